@@ -1,4 +1,15 @@
 # All knobs of the pipeline. Each DVC stage declares exactly the keys it reads.
+# The task stream T1..T8 of the paper (Table I order); DVC makes one simulate/preprocess stage per entry.
+scenarios:
+  - DR_USA_Intersection_MA
+  - DR_USA_Roundabout_FT
+  - DR_CHN_Roundabout_LN
+  - DR_CHN_Merging_ZS2
+  - DR_DEU_Roundabout_OF
+  - DR_USA_Intersection_EP0
+  - DR_USA_Intersection_GL
+  - DR_CHN_Merging_ZS0
+
 data:
   # Root of INTERACTION v1.2-format tracks: <raw_root>/train/<SCENARIO>_train.csv, <raw_root>/val/<SCENARIO>_val.csv.
   # Default: the simulator's output. With the licensed dataset, point this at its root (e.g. data/INTERACTION-Dataset-DR-v1_2).
@@ -7,6 +18,7 @@ data:
   samples_dir: data/samples
 
 simulate:
+  out_dir: data/raw/simulated   # where the simulator writes; never the licensed data's root
   seed: 0
   profile: default          # default (small, fast) | paper (Table I's training-sample counts)
   profiles:

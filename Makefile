@@ -1,0 +1,24 @@
+# Quick start:  make repro   (set up .venv, run the whole pipeline)
+#               make test    (set up .venv, run the test suite)
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+.PHONY: setup repro test bench
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r requirements.lock
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+repro: $(STAMP)
+	. $(VENV)/bin/activate && dvc repro
+
+test: $(STAMP)
+	. $(VENV)/bin/activate && python -m pytest
+
+bench: $(STAMP)
+	. $(VENV)/bin/activate && python benchmarks/bench_preprocess.py --profile default && python benchmarks/bench_learners.py

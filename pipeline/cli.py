@@ -1,0 +1,11 @@
+"""``h2c-stage``: the pipeline's stages as one command (each is also ``python -m pipeline.stages.<name>``)."""
+from __future__ import annotations
+
+import typer
+
+from pipeline.stages import preprocess, simulate, train
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Stages of the H2C reproduction pipeline.")
+app.command("simulate", help="Write INTERACTION-format tracks on the real maps.")(simulate.main)
+app.command("preprocess", help="Turn tracks and maps into Parquet samples.")(preprocess.main)
+app.command("train", help="Run one (method, seed, buffer size) over the task stream.")(train.main)
