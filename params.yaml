@@ -21,6 +21,13 @@ simulate:
   out_dir: data/raw/simulated   # where the simulator writes; never the licensed data's root
   seed: 0
   profile: default          # default (small, fast) | paper (Table I's training-sample counts)
+  # Simulator knobs (pipeline.simulate.SimConfig; omitted ones keep their defaults there).
+  arrival_rate: 0.12        # Poisson arrivals per entry lanelet (1/s)
+  warmup_s: 40.0            # simulated time before the first case (s)
+  max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
+  merge_zone: 30.0          # converging vehicles interact within this distance of a shared lanelet (m)
+  accept_gap: 3.0           # yielding vehicles wait while a priority vehicle is this close in time (s)
+  stop_dwell: 1.0           # standstill at an all-way-stop line (s)
   profiles:
     default:
       train_samples: {MA: 320, FT: 320, LN: 320, ZS2: 320, OF: 320, EP0: 320, GL: 320, ZS0: 320}
@@ -32,5 +39,31 @@ simulate:
 preprocess:
   raster_resolution: 1.0    # metres per raster pixel; extent lateral [-23, 23] m x longitudinal [-12, 75] m
   max_agents: 12            # agent slots per sample: the target, then its 11 nearest neighbours at t_c
-  max_targets_per_case: 8   # train split; val split has one target per case
+  max_targets_per_case: 8   # train split; val split: one target per case, the complete car nearest the agents' centroid at t_c
   seed: 0                   # deterministic choice of train targets when a case has more than max_targets_per_case
+                            # (smallest splitmix64 hash of (seed, case_id, track_id); see pipeline/samples.py)
+
+train:
+  # The paper's protocol (Sec. V): Adam, one pass per task, batch 8, alpha = beta = 1.
+  methods: [vanilla, agem, der, gss, h2c, joint]   # the sweep; also accepted: er, derpp, h2c_sp_only, h2c_cp_only
+  seeds: [0, 1, 2]          # the paper reports mean/std over 10 runs
+  buffer_sizes: [500, 1000, 2000, 4000]   # total memory of a method (H2C: |M_sp| = |M_cp| = half)
+  runs_dir: runs            # run directories: <runs_dir>/<method>/bs<buffer>/seed<seed>/
+  lr: 0.001
+  batch_size: 8
+  epochs_per_task: 1
+  alpha: 1.0                # weight of the replay term (DER: logit MSE; H2C: separation-buffer replay)
+  beta: 1.0                 # DER++: replayed task loss; H2C: completion-buffer replay
+  compare: 8                # B: memory samples each new sample's gradient is compared with (GSS, H2C)
+  replay_batch: 8           # memory samples replayed per step (A-GEM: the reference-gradient sample)
+  device: auto              # auto (CUDA when available) | cpu | cuda[:i]
+  eval_batch_size: 64
+  threads: 2                # torch CPU threads, fixed so that CPU results are reproducible
+
+model:
+  # Heatmap predictor (pipeline/model.py); read by ModelConfig.from_params. Loss/decoding constants of the
+  # paper (focal alpha 2, beta 4, sigma 0.6 m, 6 endpoints, 7x7 NMS) are constants in pipeline/model.py.
+  channels: 8        # conv width at the raster resolution, doubled at each coarser level
+  depth: 3           # stride-2 levels of the U-Net
+  agent_hidden: 64   # agent encoder / context width
+  groups: 4          # GroupNorm groups (must divide channels); no BatchNorm (torch.func per-sample grads)

@@ -2,9 +2,13 @@
 
 :class:`MemoryBuffer` is the shared storage: preallocated tensors per batch key (allocated
 on the first write, on the device of the data), a fill count, and uniform sampling of
-distinct slots. :class:`ReservoirBuffer` is the completion buffer M_cp of the paper
-(Algorithm 2, reservoir sampling): after n samples have streamed past, each is held with
-probability capacity / n.
+distinct slots. :class:`ReservoirBuffer` (alias :data:`CompletionBuffer`) is the completion
+buffer M_cp of the paper (Algorithm 2, reservoir sampling): after n samples have streamed
+past, each is held with probability capacity / n. :class:`SeparationBuffer` is the
+separation buffer M_sp (Algorithm 1, GSS-greedy selection on gradient diversity).
+
+All random draws use the buffer's ``generator`` (a CPU ``torch.Generator``); slot indices
+and scores live on the CPU, the stored tensors on the device of the data.
 """
 from __future__ import annotations
 
@@ -12,6 +16,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
+
+import torch.nn.functional as F
 
 from h2c.interface import Batch, batch_size
 
@@ -47,6 +53,8 @@ class MemoryBuffer:
         self.size = max(self.size, int(slots.max()) + 1)
 
     def get(self, slots: Tensor) -> Batch:
+        """Rows ``slots`` (any device) of every stored key, on the storage device."""
+        slots = slots.to(self._device())
         return {k: v[slots] for k, v in self.data.items()}
 
     def random_slots(self, n: int) -> Tensor:
@@ -55,7 +63,7 @@ class MemoryBuffer:
         return torch.randperm(self.size, generator=self.generator)[:n]
 
     def sample(self, n: int) -> Batch:
-        return self.get(self.random_slots(n).to(self._device()))
+        return self.get(self.random_slots(n))
 
     def _device(self) -> torch.device:
         return next(iter(self.data.values())).device if self.data else torch.device("cpu")
@@ -87,3 +95,87 @@ class ReservoirBuffer(MemoryBuffer):
         rows = torch.tensor(list(last.values()), dtype=torch.long)
         self.write(slots, batch, rows)
         self.seen += n
+
+
+#: The paper's completion buffer M_cp is plain reservoir sampling.
+CompletionBuffer = ReservoirBuffer
+
+
+def separation_scores(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
+    """Algorithm 1 score q_j = 1 + max_b cos(g_j, G_b), in [0, 2], shape [N].
+
+    ``new_grads`` [N, P] are the new samples' gradients, ``memory_grads`` [B, P] those of B
+    memory samples. A zero gradient has cosine 0 with everything. With no memory sample to
+    compare against (B = 0) the score is the neutral 1.
+    """
+    if memory_grads.shape[0] == 0:
+        return torch.ones(new_grads.shape[0], dtype=new_grads.dtype, device=new_grads.device)
+    cos = F.normalize(new_grads, dim=1) @ F.normalize(memory_grads, dim=1).T  # [N, B]
+    return (1.0 + cos.max(dim=1).values).clamp(0.0, 2.0)
+
+
+class SeparationBuffer(MemoryBuffer):
+    """Separation buffer M_sp (paper Algorithm 1, GSS-greedy), given each new sample's score.
+
+    Each stored item keeps the score q it was admitted with (``scores``, CPU float32
+    [capacity]); scores are not refreshed when an item is later compared against (as in the
+    paper's Algorithm 1; GSS's optional refresh is not done). The caller computes the scores
+    of the new samples with :func:`separation_scores` against the gradients of
+    ``compare`` distinct random memory samples (:meth:`compare_slots`); the buffer only takes
+    the admission decisions, so it works with any loss or gradient (H2C, GSS).
+    """
+
+    def __init__(self, capacity: int, generator: torch.Generator, compare: int = 8) -> None:
+        super().__init__(capacity, generator)
+        if compare <= 0:
+            raise ValueError(f"compare must be positive, got {compare}")
+        self.compare = compare
+        self.scores = torch.zeros(capacity, dtype=torch.float32)
+
+    def compare_slots(self) -> Tensor:
+        """``min(compare, size)`` distinct filled slots, uniformly at random (the B of Algorithm 1)."""
+        return self.random_slots(self.compare)
+
+    def add(self, batch: Batch, scores: Tensor) -> Tensor:
+        """Offer the batch's samples in order; ``scores`` [N] are their q_j.
+
+        While not full a sample is stored in the next free slot. When full, a sample with
+        q_j < 1 picks a candidate slot i with probability q_i / sum(q) and replaces it with
+        probability q_i / (q_i + q_j); the slot's score becomes q_j. Decisions are sequential
+        within the batch (a later sample sees the scores left by earlier ones). Returns the
+        slot each sample was written to, -1 where not admitted, shape [N] (CPU int64).
+        """
+        n = batch_size(batch)
+        q = scores.detach().to("cpu", torch.float32)
+        written = torch.full((n,), -1, dtype=torch.long)
+        filled = self.size
+        for j in range(n):
+            if filled < self.capacity:
+                slot = filled
+                filled += 1
+            elif q[j] < 1.0:
+                total = self.scores.sum()
+                if total <= 0:  # every item maximally diverse (q_i = 0): never replaced
+                    continue
+                slot = int(torch.multinomial(self.scores, 1, generator=self.generator))
+                q_i = self.scores[slot]
+                if torch.rand((), generator=self.generator) >= q_i / (q_i + q[j]):
+                    continue
+            else:
+                continue
+            self.scores[slot] = q[j]
+            written[j] = slot
+        # A later sample of the batch may replace an earlier one's slot: last writer wins.
+        last = {int(s): r for r, s in enumerate(written.tolist()) if s >= 0}
+        slots = torch.tensor(list(last), dtype=torch.long)
+        self.write(slots, batch, torch.tensor(list(last.values()), dtype=torch.long))
+        self.seen += n
+        return written
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "scores": self.scores[: self.size].clone()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.scores = torch.zeros(self.capacity, dtype=torch.float32)
+        self.scores[: self.size] = state["scores"]

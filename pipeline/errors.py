@@ -26,7 +26,7 @@ def clean_errors(func: F) -> F:
             return func(*args, **kwargs)
         except (ValueError, FileNotFoundError, KeyError) as exc:
             msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-            stderr.print(f"[bold red]error:[/] {msg}", highlight=False)
+            stderr.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]

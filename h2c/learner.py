@@ -1,0 +1,157 @@
+"""The H2C learner: separation buffer M_sp + completion buffer M_cp, task-free replay.
+
+One step on a new batch S (N samples)::
+
+    L = mean_S L_s + alpha * mean_{R_sp} L_replay + beta * mean_{R_cp} L_replay
+
+with R_sp, R_cp ``replay_batch`` distinct random samples of M_sp and M_cp, L_s the task
+loss and L_replay = task loss + distillation to the stored logits (:mod:`h2c.loss`). After
+the step the new samples are offered to both buffers, stored with ``logits_init`` = the
+model's logits on them from this step's forward pass (before the update, as DER stores
+them). The separation scores q_j compare each new sample's task-loss gradient with the
+replay-loss gradients of the first ``compare`` samples of the M_sp draw (so R_sp doubles as
+the B comparison samples; B = min(compare, |M_sp|)); all gradients are taken at the
+parameters before the update. A memory sample's replay-loss gradient is the loss it is
+trained with; for a sample just inserted it equals its task-loss gradient (its logits
+equal ``logits_init``).
+
+Fused path (default): per-sample gradients are computed once, with ``vmap``, for the
+concatenation [S ; R_sp ; R_cp]; the scores come from its rows and the training gradient
+is their weighted sum, written into ``.grad`` before the Adam step (no second backward).
+The plain path (``fused=False``) does an ordinary backward of L plus separate per-sample
+gradients for the scores; both give the same result up to float rounding.
+
+Departures of the public reference code, where this follows the paper: the separation
+score compares against B = ``compare`` memory samples (the code: one); memory labels are
+stored as floats (the code: metre labels as integers); beta weights the completion term
+(the code never reads it); no 1.5 m shift of the first endpoint (a decoding matter, not
+done anywhere here).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from h2c.buffers import MemoryBuffer, ReservoirBuffer, SeparationBuffer, separation_scores
+from h2c.grads import per_sample_grads, write_grad
+from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
+from h2c.loss import LOGITS_INIT, REPLAY_WEIGHT, mixed_loss, replay_loss
+
+
+class H2C(Learner):
+    """H2C (paper): total memory ``buffer_size`` split equally, |M_sp| = |M_cp| = buffer_size // 2.
+
+    Ablations: with ``use_separation=False`` (or ``use_completion=False``) the remaining
+    buffer gets the whole ``buffer_size`` and its loss term alone is kept.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss_fn: LossFn,
+        *,
+        lr: float,
+        generator: torch.Generator,
+        buffer_size: int,
+        alpha: float = 1.0,
+        beta: float = 1.0,
+        compare: int = 8,
+        replay_batch: int = 8,
+        use_separation: bool = True,
+        use_completion: bool = True,
+        fused: bool = True,
+    ) -> None:
+        super().__init__(model, loss_fn, lr=lr, generator=generator)
+        if not (use_separation or use_completion):
+            raise ValueError("H2C needs at least one of the separation and completion buffers")
+        if replay_batch <= 0:
+            raise ValueError(f"replay_batch must be positive, got {replay_batch}")
+        capacity = buffer_size // 2 if use_separation and use_completion else buffer_size
+        self.separation = SeparationBuffer(capacity, generator, compare) if use_separation else None
+        self.completion = ReservoirBuffer(capacity, generator) if use_completion else None
+        self.alpha, self.beta = alpha, beta
+        self.replay_batch = replay_batch
+        self.fused = fused
+        self.replay_loss = replay_loss(loss_fn)
+        self.mixed_loss = mixed_loss(loss_fn)
+
+    def observe(self, batch: Batch) -> float:
+        """One step on ``batch`` plus replay, then insertion into the buffers; returns L (float)."""
+        sp, n_sp_train, n_compare = self._draw_separation()
+        cp = self.completion.sample(self.replay_batch) if self.completion is not None else {}
+        step = self._fused_step if self.fused else self._plain_step
+        loss, logits, q = step(batch, sp, n_sp_train, n_compare, cp)
+        new = {**batch, LOGITS_INIT: logits}
+        if self.separation is not None:
+            self.separation.add(new, q)
+        if self.completion is not None:
+            self.completion.add(new)
+        return loss
+
+    def _draw_separation(self) -> tuple[Batch, int, int]:
+        """Distinct random M_sp samples: the first ``n_train`` are replayed, the first ``n_compare`` scored against."""
+        if self.separation is None:
+            return {}, 0, 0
+        slots = self.separation.random_slots(max(self.separation.compare, self.replay_batch))
+        n = slots.numel()
+        return self.separation.get(slots), min(n, self.replay_batch), min(n, self.separation.compare)
+
+    def _fused_step(
+        self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
+    ) -> tuple[float, Tensor, Tensor]:
+        n = batch_size(batch)
+        n_sp, n_cp = (batch_size(sp) if sp else 0), (batch_size(cp) if cp else 0)
+        weights = [torch.full((n,), 1.0 / n)]
+        if n_sp + n_cp == 0:
+            big, loss_fn = batch, self.loss_fn
+        else:
+            memory = [m for m in (sp, cp) if m]
+            init_shape = memory[0][LOGITS_INIT].shape[1:]
+            new = {
+                **batch,
+                LOGITS_INIT: memory[0][LOGITS_INIT].new_zeros((n, *init_shape)),  # unused: weight 0
+                REPLAY_WEIGHT: torch.zeros(n, device=memory[0][LOGITS_INIT].device),
+            }
+            mem = [{**m, REPLAY_WEIGHT: torch.ones(batch_size(m), device=m[LOGITS_INIT].device)} for m in memory]
+            big, loss_fn = concat(new, *mem, keys=list(new)), self.mixed_loss
+            if n_sp:
+                train = torch.full((n_sp_train,), self.alpha / n_sp_train)
+                weights.append(torch.cat([train, torch.zeros(n_sp - n_sp_train)]))  # compare-only: weight 0
+            if n_cp:
+                weights.append(torch.full((n_cp,), self.beta / n_cp))
+        g = per_sample_grads(self.model, loss_fn, big)
+        w = torch.cat(weights).to(g.grads)
+        write_grad(self.model, w @ g.grads)
+        self.optimizer.step()
+        q = separation_scores(g.grads[:n], g.grads[n : n + n_compare])
+        return float(w @ g.losses), g.logits[:n], q
+
+    def _plain_step(
+        self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
+    ) -> tuple[float, Tensor, Tensor]:
+        logits = self.model(batch)
+        loss = self.loss_fn(logits, batch).mean()
+        if sp:
+            replay = select(sp, slice(0, n_sp_train))
+            loss = loss + self.alpha * self.replay_loss(self.model(replay), replay).mean()
+        if cp:
+            loss = loss + self.beta * self.replay_loss(self.model(cp), cp).mean()
+        q = torch.ones(batch_size(batch))
+        if self.separation is not None:
+            new_grads = per_sample_grads(self.model, self.loss_fn, batch).grads
+            memory_grads = (
+                per_sample_grads(self.model, self.replay_loss, select(sp, slice(0, n_compare))).grads
+                if n_compare
+                else new_grads[:0]
+            )
+            q = separation_scores(new_grads, memory_grads)
+        return self._sgd_step(loss), logits.detach(), q
+
+    def memory_sample_ids(self) -> Tensor:
+        """``sample_id`` of every occupied slot, M_sp first then M_cp (a sample held in both appears twice)."""
+        ids = [buf.data["sample_id"][: len(buf)].cpu() for buf in self.buffers().values() if len(buf)]
+        return torch.cat(ids) if ids else torch.empty(0, dtype=torch.long)
+
+    def buffers(self) -> dict[str, MemoryBuffer]:
+        named: dict[str, MemoryBuffer | None] = {"separation": self.separation, "completion": self.completion}
+        return {name: buf for name, buf in named.items() if buf is not None}

@@ -1,0 +1,256 @@
+"""Reading and validating INTERACTION v1.2 track files (``<SCENARIO>_train.csv`` / ``_val.csv``).
+
+Layout (one row per agent and frame): ``case_id, track_id, frame_id, timestamp_ms, agent_type,
+x, y, vx, vy, psi_rad, length, width``. Units: metres (x, y in the map's local frame, x east,
+y north), m/s (vx, vy), rad (psi_rad, counter-clockwise from +x), milliseconds. 40 frames per
+case (``frame_id`` 1..40, 10 Hz). ``case_id`` is written as a float (``1.0``). Vehicles have
+``agent_type == "car"`` and an integer ``track_id``; pedestrians/bicycles have
+``agent_type == "pedestrian/bicycle"``, ``track_id`` like ``P12`` and empty ``psi_rad``,
+``length`` and ``width``.
+
+:func:`read_tracks` reads a file with an explicit schema and checks it; every problem raises
+:class:`InteractionFormatError` naming the file, the offending data rows (``data row N`` is the
+N-th row after the header, i.e. CSV line N + 1; both are given) or case, the column and what was
+expected. Nothing is dropped or repaired here.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from pipeline.errors import InputError
+from pipeline.io import atomic_path
+
+N_FRAMES = 40
+CAR = "car"
+PEDESTRIAN = "pedestrian/bicycle"
+AGENT_TYPES = (CAR, PEDESTRIAN)
+
+#: Column name -> dtype as read from the CSV (``case_id`` is converted to Int64 after checking).
+CSV_SCHEMA: dict[str, pl.DataType] = {
+    "case_id": pl.Float64(),
+    "track_id": pl.String(),
+    "frame_id": pl.Int64(),
+    "timestamp_ms": pl.Int64(),
+    "agent_type": pl.String(),
+    "x": pl.Float64(),
+    "y": pl.Float64(),
+    "vx": pl.Float64(),
+    "vy": pl.Float64(),
+    "psi_rad": pl.Float64(),
+    "length": pl.Float64(),
+    "width": pl.Float64(),
+}
+COLUMNS: tuple[str, ...] = tuple(CSV_SCHEMA)
+
+#: Columns that must be finite in every row / additionally in every car row.
+REQUIRED_ALL = ("x", "y", "vx", "vy")
+REQUIRED_CAR = ("psi_rad", "length", "width")
+
+_MAX_LISTED = 5
+_ROW = "row"  # 1-based data-row index added while validating
+
+
+class InteractionFormatError(InputError):
+    """An INTERACTION track file that does not match the expected layout or content."""
+
+
+def _rows_text(rows: list[int], total: int) -> str:
+    """'data rows 3, 7 (CSV lines 4, 8)' for the first few offending rows, plus how many more."""
+    shown = rows[:_MAX_LISTED]
+    word = "data row" if total == 1 else "data rows"
+    text = f"{word} {', '.join(map(str, shown))} (CSV line{'s' if total > 1 else ''} {', '.join(str(r + 1) for r in shown)})"
+    if total > len(shown):
+        text += f" and {total - len(shown)} more"
+    return text
+
+
+def _fail_rows(path: Path, bad: pl.DataFrame, column: str, expected: str) -> None:
+    """Raise for the rows of ``bad`` (which carries the ``row`` column), if any."""
+    if bad.height:
+        rows = bad[_ROW].head(_MAX_LISTED).to_list()
+        raise InteractionFormatError(
+            f"{path}: {_rows_text(rows, bad.height)}, column {column!r}: expected {expected}"
+        )
+
+
+def _cases_text(cases: list[int], total: int) -> str:
+    shown = ", ".join(map(str, cases[:_MAX_LISTED]))
+    more = f" and {total - _MAX_LISTED} more" if total > _MAX_LISTED else ""
+    return f"case{'s' if total > 1 else ''} {shown}{more}"
+
+
+def _check_header(path: Path) -> None:
+    try:
+        header = pl.read_csv(path, n_rows=0, infer_schema=False).columns
+    except (pl.exceptions.NoDataError, pl.exceptions.ComputeError) as exc:
+        raise InteractionFormatError(f"{path}: not a readable CSV file ({exc})") from None
+    missing = [c for c in COLUMNS if c not in header]
+    unexpected = [c for c in header if c not in CSV_SCHEMA]
+    if missing or unexpected or len(header) != len(set(header)):
+        parts = []
+        if missing:
+            parts.append(f"missing column(s) {', '.join(map(repr, missing))}")
+        if unexpected:
+            parts.append(f"unexpected column(s) {', '.join(map(repr, unexpected))}")
+        if len(header) != len(set(header)):
+            parts.append("duplicate column names")
+        raise InteractionFormatError(
+            f"{path}: header (CSV line 1): {'; '.join(parts)}; expected the columns {', '.join(COLUMNS)}"
+        )
+
+
+def _locate_parse_error(path: Path) -> None:
+    """Re-read as text and raise for the first cell that does not parse as its column's dtype."""
+    raw = pl.read_csv(path, infer_schema=False).with_row_index(_ROW, offset=1)
+    for column, dtype in CSV_SCHEMA.items():
+        if dtype == pl.String():
+            continue
+        text = pl.col(column)
+        bad = raw.filter(
+            text.is_not_null() & (text.str.strip_chars() != "") & text.cast(dtype, strict=False).is_null()
+        )
+        kind = "an integer" if dtype == pl.Int64() else "a number"
+        _fail_rows(path, bad, column, f"{kind}, found {bad[column][0]!r}" if bad.height else kind)
+
+
+def _read_typed(path: Path) -> pl.DataFrame:
+    try:
+        return pl.scan_csv(path, schema_overrides=CSV_SCHEMA).with_row_index(_ROW, offset=1).collect()
+    except pl.exceptions.ComputeError as exc:
+        _locate_parse_error(path)
+        raise InteractionFormatError(f"{path}: could not be parsed: {exc}") from None
+
+
+def _check_rows(path: Path, df: pl.DataFrame) -> None:
+    """Per-row checks: identifiers, agent types, finite values, frame range."""
+    for column in ("case_id", "track_id", "frame_id", "timestamp_ms", "agent_type"):
+        _fail_rows(path, df.filter(pl.col(column).is_null()), column, "a value (found an empty cell)")
+    _fail_rows(
+        path,
+        df.filter(pl.col("case_id").is_nan() | (pl.col("case_id") != pl.col("case_id").floor())),
+        "case_id",
+        "a whole number (e.g. 1.0)",
+    )
+    _fail_rows(
+        path,
+        df.filter(~pl.col("agent_type").is_in(AGENT_TYPES)),
+        "agent_type",
+        f"one of {', '.join(map(repr, AGENT_TYPES))}",
+    )
+    is_car = pl.col("agent_type") == CAR
+    _fail_rows(
+        path,
+        df.filter(is_car & ~pl.col("track_id").str.contains(r"^[0-9]+$")),
+        "track_id",
+        "an integer track id in a 'car' row",
+    )
+    _fail_rows(
+        path,
+        df.filter(~is_car & ~pl.col("track_id").str.contains(r"^P[0-9]+$")),
+        "track_id",
+        f"a track id like 'P12' in a {PEDESTRIAN!r} row",
+    )
+    for column in REQUIRED_ALL:
+        value = pl.col(column)
+        _fail_rows(path, df.filter(value.is_null() | ~value.is_finite()), column, "a finite number (found empty/NaN/inf)")
+    for column in REQUIRED_CAR:
+        value = pl.col(column)
+        _fail_rows(
+            path,
+            df.filter(is_car & (value.is_null() | ~value.is_finite())),
+            column,
+            "a finite number in a 'car' row (found empty/NaN/inf)",
+        )
+    _fail_rows(
+        path,
+        df.filter((pl.col("frame_id") < 1) | (pl.col("frame_id") > N_FRAMES)),
+        "frame_id",
+        f"an integer in 1..{N_FRAMES}",
+    )
+
+
+def _check_structure(path: Path, df: pl.DataFrame, split: str | None) -> None:
+    """Per-case/track checks: duplicates, consistent agent type, complete frame range, val targets."""
+    per_track = df.group_by("case_id", "track_id").agg(
+        pl.len().alias("n"),
+        pl.col("frame_id").n_unique().alias("frames"),
+        pl.col("agent_type").n_unique().alias("types"),
+        (pl.col("agent_type").first() == CAR).alias("is_car"),
+        pl.col(_ROW).min(),
+    )
+    dup_tracks = per_track.filter(pl.col("n") != pl.col("frames")).sort(_ROW)
+    if dup_tracks.height:
+        t = dup_tracks.row(0, named=True)
+        rows = df.filter((pl.col("case_id") == t["case_id"]) & (pl.col("track_id") == t["track_id"]))
+        rows = rows.filter(pl.col("frame_id").is_duplicated())
+        frame = rows.sort(_ROW)["frame_id"][0]
+        rows = rows.filter(pl.col("frame_id") == frame)[_ROW].sort().to_list()
+        raise InteractionFormatError(
+            f"{path}: {_rows_text(rows, len(rows))}: duplicate (case_id, track_id, frame_id) = "
+            f"({t['case_id']}, {t['track_id']}, {frame}); expected one row per agent and frame"
+        )
+    mixed = per_track.filter(pl.col("types") > 1).sort(_ROW)
+    if mixed.height:
+        r = mixed.row(0, named=True)
+        raise InteractionFormatError(
+            f"{path}: case {r['case_id']}, track {r['track_id']}, column 'agent_type': "
+            "expected one agent type per track, found several"
+        )
+    frames = df.group_by("case_id").agg(pl.col("frame_id").n_unique().alias("n")).filter(pl.col("n") != N_FRAMES)
+    if frames.height:
+        frames = frames.sort("case_id")
+        raise InteractionFormatError(
+            f"{path}: {_cases_text(frames['case_id'].to_list(), frames.height)}, column 'frame_id': "
+            f"expected every frame 1..{N_FRAMES} present in each case (found {frames['n'][0]} distinct frames)"
+        )
+    if split == "val":
+        ok = per_track.group_by("case_id").agg((pl.col("is_car") & (pl.col("n") == N_FRAMES)).any().alias("ok"))
+        bad = ok.filter(~pl.col("ok")).sort("case_id")["case_id"].to_list()
+        if bad:
+            raise InteractionFormatError(
+                f"{path}: {_cases_text(bad, len(bad))}, column 'track_id': expected (validation split) at "
+                f"least one 'car' with a complete {N_FRAMES}-frame track to serve as the case's target"
+            )
+
+
+def split_of(path: str | Path) -> str | None:
+    """``"train"`` / ``"val"`` from an INTERACTION file name (``*_train.csv`` / ``*_val.csv``), else None."""
+    name = Path(path).name
+    for split in ("train", "val"):
+        if name.endswith(f"_{split}.csv"):
+            return split
+    return None
+
+
+def read_tracks(path: str | Path, split: str | None = None) -> pl.DataFrame:
+    """Read and validate one INTERACTION track file.
+
+    ``split`` ("train" | "val") defaults to the one in the file name (:func:`split_of`); on the
+    validation split every case must have at least one ``car`` with a complete 40-frame track
+    (its target). Returns the file's rows in file order with the columns of :data:`COLUMNS`,
+    ``case_id`` as Int64, ``track_id`` as String, ``frame_id``/``timestamp_ms`` as Int64 and the
+    measurements as Float64 (null ``psi_rad``/``length``/``width`` for pedestrians/bicycles).
+    Raises :class:`InteractionFormatError` (file, rows or case, column, expectation), also for a
+    missing file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InteractionFormatError(f"{path}: track file not found (expected an INTERACTION v1.2 CSV)")
+    split = split if split is not None else split_of(path)
+    _check_header(path)
+    df = _read_typed(path)
+    if df.height == 0:
+        raise InteractionFormatError(f"{path}: no data rows after the header; expected agent rows")
+    _check_rows(path, df)
+    df = df.with_columns(pl.col("case_id").cast(pl.Int64))
+    _check_structure(path, df, split)
+    return df.select(COLUMNS)
+
+
+def write_tracks(tracks: pl.DataFrame, path: str | Path) -> None:
+    """Write ``tracks`` (the columns of :data:`COLUMNS`) in the INTERACTION layout, atomically:
+    ``case_id`` as a float (``1.0``), empty cells for nulls (pedestrian ``psi_rad``/``length``/``width``)."""
+    with atomic_path(path) as tmp:
+        tracks.select(pl.col("case_id").cast(pl.Float64), *COLUMNS[1:]).write_csv(tmp, null_value="")

@@ -1,0 +1,73 @@
+"""Stage ``preprocess``: INTERACTION tracks + lanelet2 map -> Parquet samples of one scenario.
+
+Reads params ``data.raw_root``, ``data.maps_dir``, ``data.samples_dir`` and the ``preprocess``
+section. Input ``<raw_root>/<split>/<SCENARIO>_<split>.csv`` and ``<maps_dir>/<SCENARIO>.osm``;
+output ``<samples_dir>/<split>/<SCENARIO>.parquet`` (see :mod:`pipeline.samples`), written
+atomically. The map is rasterised once for both splits. Prints what was skipped on purpose.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from pipeline.errors import clean_errors
+from pipeline.interaction import read_tracks
+from pipeline.maps import load_scenario_map
+from pipeline.params import get, load_params
+from pipeline.raster import N_CHANNELS, crop_patches, rasterise_map
+from pipeline.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
+from pipeline.tasks import task_by_scenario
+
+
+def preprocess_scenario(
+    raw_root: Path, maps_dir: Path, samples_dir: Path, scenario: str, splits: tuple[str, ...],
+    preprocess: dict[str, Any], console: Console | None = None,
+) -> list[SampleSummary]:
+    """Preprocess ``splits`` of ``scenario``; returns one summary per split (and prints progress)."""
+    console = console or Console()
+    cfg = PreprocessConfig.from_params(preprocess)
+    world = rasterise_map(load_scenario_map(maps_dir, scenario), cfg.raster_resolution)
+    patches = functools.partial(crop_patches, world, resolution=cfg.raster_resolution)
+    summaries = []
+    for split in splits:
+        tracks = read_tracks(raw_root / split / f"{scenario}_{split}.csv", split=split)
+        n_cases = tracks["case_id"].n_unique()
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=console, transient=True) as progress:
+            bar = progress.add_task(f"{scenario} {split}: cases", total=n_cases)
+            summary = write_samples(
+                tracks, samples_dir / split / f"{scenario}.parquet", scenario=scenario, split=split,
+                preprocess=preprocess, patches=patches, n_channels=N_CHANNELS,
+                on_cases=lambda k: progress.advance(bar, k),
+            )
+        del tracks
+        for line in summary.lines():
+            console.print(line, highlight=False, soft_wrap=True)
+        summaries.append(summary)
+    return summaries
+
+
+@clean_errors
+def main(
+    params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
+    scenario: str = typer.Option(..., "--scenario", help="Full scenario name, e.g. DR_USA_Intersection_MA."),
+    split: Optional[str] = typer.Option(None, "--split", help="train or val (default: both)."),
+) -> None:
+    """Turn one scenario's INTERACTION tracks and map into Parquet samples."""
+    p = load_params(params)
+    task_by_scenario(scenario)
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
+    preprocess_scenario(
+        Path(get(p, "data.raw_root")), Path(get(p, "data.maps_dir")), Path(get(p, "data.samples_dir")),
+        scenario, (split,) if split else SPLITS, get(p, "preprocess"),
+    )
+
+
+if __name__ == "__main__":
+    typer.run(main)

@@ -1,0 +1,104 @@
+"""End to end: `dvc repro preprocess` on tiny params in a fresh temporary git repository."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from pipeline.loader import load_samples
+from pipeline.params import params_hash
+from pipeline.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ["DR_USA_Intersection_MA", "DR_CHN_Merging_ZS2"]
+TRAIN_SAMPLES, VAL_CASES = 24, 5
+COLUMNS = {
+    "scenario", "split", "case_id", "track_id", "origin_x", "origin_y", "origin_psi", "speed_now", "speed_final",
+    "heading_now", "heading_final", "agents", "agents_valid", "future", "raster",
+}
+
+
+def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    repo = tmp_path_factory.mktemp("repo")
+    for name in ("pipeline", "h2c"):
+        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "dvc.yaml", repo / "dvc.yaml")
+    (repo / "data" / "maps").mkdir(parents=True)
+    for scenario in SCENARIOS:
+        shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params["scenarios"] = SCENARIOS
+    params["simulate"]["profile"] = "tiny"
+    params["simulate"]["profiles"]["tiny"] = {
+        "train_samples": {"MA": TRAIN_SAMPLES, "ZS2": TRAIN_SAMPLES},
+        "val_cases": {"MA": VAL_CASES, "ZS2": VAL_CASES},
+    }
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    _run(["git", "init", "-q"], repo)
+    _run(["dvc", "init", "-q"], repo)
+    _run(["dvc", "repro", "preprocess"], repo)
+    return repo
+
+
+def _expected_train_rows(csv: Path, cap: int) -> int:
+    """Cars with all 40 frames, at most ``cap`` per case: computed from the CSV independently."""
+    tracks = pl.read_csv(csv, schema_overrides={"track_id": pl.String})
+    complete = (
+        tracks.filter(pl.col("agent_type") == "car")
+        .group_by("case_id", "track_id").agg(pl.col("frame_id").n_unique().alias("n"))
+        .filter(pl.col("n") == 40)
+        .group_by("case_id").agg(pl.len().clip(upper_bound=cap).alias("k"))
+    )
+    return int(complete["k"].sum())
+
+
+def test_repro_writes_samples_per_scenario_and_split(repo: Path) -> None:
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    cap = params["preprocess"]["max_targets_per_case"]
+    for scenario in SCENARIOS:
+        expected_hash = params_hash(stage_params(params["preprocess"], scenario))
+        for split in ("train", "val"):
+            path = repo / "data" / "samples" / split / f"{scenario}.parquet"
+            pf = pq.ParquetFile(path)
+            assert set(pf.schema_arrow.names) == COLUMNS
+            meta = pf.schema_arrow.metadata
+            assert meta[META_SCHEMA_VERSION].decode() == SCHEMA_VERSION
+            assert meta[META_PARAMS_HASH].decode() == expected_hash
+            shapes = json.loads(meta[META_SHAPES])
+            assert pf.metadata.row_group(0).column(0).compression == "ZSTD"
+            csv = repo / "data" / "raw" / "simulated" / split / f"{scenario}_{split}.csv"
+            n = pf.metadata.num_rows
+            if split == "train":
+                assert n == _expected_train_rows(csv, cap) >= TRAIN_SAMPLES
+            else:
+                assert n == VAL_CASES == pl.read_csv(csv)["case_id"].n_unique()
+            table = pq.read_table(path, columns=["scenario", "split"])
+            assert set(table["scenario"].to_pylist()) == {scenario}
+            assert set(table["split"].to_pylist()) == {split}
+            samples = load_samples(path)
+            assert len(samples) == n
+            assert samples.tensors["raster"].shape[1:] == (shapes["C"], shapes["H"], shapes["W"])
+
+
+def test_repro_is_up_to_date_and_locked(repo: Path) -> None:
+    lock = yaml.safe_load((repo / "dvc.lock").read_text())
+    assert {f"preprocess@{s}" for s in SCENARIOS} | {f"simulate@{s}" for s in SCENARIOS} <= set(lock["stages"])
+    status = _run(["dvc", "status"], repo)
+    assert "changed" not in status.stdout, status.stdout
