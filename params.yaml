@@ -58,7 +58,7 @@ train:
   replay_batch: 8           # memory samples replayed per step (A-GEM: the reference-gradient sample)
   device: auto              # auto (CUDA when available) | cpu | cuda[:i]
   eval_batch_size: 64
-  threads: 2                # torch CPU threads, fixed so that CPU results are reproducible
+  threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
 
 model:
   # Heatmap predictor (pipeline/model.py); read by ModelConfig.from_params. Loss/decoding constants of the

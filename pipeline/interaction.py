@@ -249,8 +249,12 @@ def read_tracks(path: str | Path, split: str | None = None) -> pl.DataFrame:
     return df.select(COLUMNS)
 
 
-def write_tracks(tracks: pl.DataFrame, path: str | Path) -> None:
+def write_tracks(tracks: pl.DataFrame, path: str | Path, float_precision: int | None = None) -> None:
     """Write ``tracks`` (the columns of :data:`COLUMNS`) in the INTERACTION layout, atomically:
-    ``case_id`` as a float (``1.0``), empty cells for nulls (pedestrian ``psi_rad``/``length``/``width``)."""
+    ``case_id`` as a float (``1.0``), empty cells for nulls (pedestrian ``psi_rad``/``length``/``width``),
+    floats rounded to ``float_precision`` decimals when given (the real files use 3)."""
     with atomic_path(path) as tmp:
-        tracks.select(pl.col("case_id").cast(pl.Float64), *COLUMNS[1:]).write_csv(tmp, null_value="")
+        case_id = pl.col("case_id").cast(pl.Int64).cast(pl.String) + ".0"  # whole numbers, written as the real files do
+        tracks.select(case_id, *COLUMNS[1:]).write_csv(
+            tmp, null_value="", float_precision=float_precision
+        )

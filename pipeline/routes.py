@@ -1,0 +1,344 @@
+"""Routes through a lanelet2 map for the traffic simulator.
+
+Everything here is derived from the map with lanelet2 (German vehicle traffic rules):
+
+* **entries** are lanelets without a predecessor in the ``RoutingGraph`` (``graph.previous``
+  empty), **exits** are lanelets without a successor (``graph.following`` empty);
+* a **route** is ``graph.shortestPath(entry, exit)`` for every connected (entry, exit)
+  pair; it may contain lane changes (consecutive lanelets related ``Left``/``Right``);
+* the route's driving line is the concatenation of the lanelet centrelines (lanelet2's
+  ``centerline``), resampled every ``DS`` metres; a lane change is a smooth (smoothstep)
+  blend between the centreline of the lane left and that of the lane joined, over a
+  window of ``LANE_CHANGE_LENGTH`` metres centred on the lateral transition;
+* **speed limits** come from ``traffic_rules.speedLimit(lanelet)`` (the maps'
+  ``speed_limit`` regulatory elements; km/h in lanelet2, m/s here);
+* **stop lines** are the ref lines of ``all_way_stop`` regulatory elements (MA, EP0),
+  located on each route where the line crosses the route's driving line.
+
+Frames and units: the map frame of :func:`pipeline.maps.load_map` (x east, y north, metres);
+arc length ``s`` in metres along a route's driving line; headings in radians, counter-clockwise
+from +x; speeds in m/s; curvature in 1/m.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import lanelet2
+import numpy as np
+from lanelet2.routing import RelationType
+from lanelet2.traffic_rules import Locations, Participants
+
+#: Spacing of the resampled driving lines (m).
+DS = 0.25
+#: Length of the blend window of a lane change (m).
+LANE_CHANGE_LENGTH = 24.0
+#: Half-width of the moving average that rounds the kinks where centrelines meet (m).
+SMOOTH_HALF_WIDTH = 1.5
+#: Half-width of the moving average applied to the curvature before speed capping (m).
+CURVATURE_SMOOTH_HALF_WIDTH = 3.0
+#: Window of the peak curvature used for speed capping (m); see :func:`peak_curvature`.
+PEAK_CURVATURE_WINDOW = 1.0
+
+#: Scenarios that share one map and are split by travel direction: scenario -> (cos sign of
+#: the route's mean heading). ZS0's targets drive west on the northern carriageway
+#: (psi ~ pi), ZS2's east on the southern one (psi ~ 0).
+DIRECTION_SPLIT: dict[str, int] = {"DR_CHN_Merging_ZS0": -1, "DR_CHN_Merging_ZS2": +1}
+
+
+@dataclass(frozen=True)
+class Route:
+    """One entry-to-exit route with its resampled driving line.
+
+    Arrays are sampled at ``s = i * DS`` for ``i = 0 .. len(xy) - 1``.
+    """
+
+    entry: int  #: lanelet id of the entry lanelet
+    exit: int  #: lanelet id of the exit lanelet
+    lanelets: tuple[int, ...]  #: lanelet ids in path order (lane changes included)
+    xy: np.ndarray  #: [P, 2] float64, driving line in the map frame (m)
+    heading: np.ndarray  #: [P] float64, tangent direction (rad, unwrapped)
+    curvature: np.ndarray  #: [P] float64, signed curvature (1/m), smoothed
+    speed_limit: np.ndarray  #: [P] float64, legal limit (m/s)
+    lanelet_ranges: tuple[tuple[int, float, float], ...]  #: (lanelet id, s_start, s_end) in m
+    stop_s: np.ndarray  #: [K] float64, sorted arc lengths of all-way-stop lines on the route (m)
+
+    @property
+    def length(self) -> float:
+        """Arc length of the driving line (m)."""
+        return float((len(self.xy) - 1) * DS)
+
+    @property
+    def mean_heading(self) -> float:
+        """Direction of the mean unit tangent (rad, in (-pi, pi])."""
+        return float(np.arctan2(np.sin(self.heading).mean(), np.cos(self.heading).mean()))
+
+
+@dataclass
+class RoadNetwork:
+    """Entries, exits and routes of one map (after any direction split)."""
+
+    entries: tuple[int, ...]  #: entry lanelet ids (all of the map's, sorted)
+    exits: tuple[int, ...]  #: exit lanelet ids (all of the map's, sorted)
+    routes: list[Route] = field(default_factory=list)
+    #: (yielding lanelet id, right-of-way lanelet id) pairs of the map's ``right_of_way`` elements
+    yields: frozenset[tuple[int, int]] = frozenset()
+
+
+def right_of_way_pairs(lmap: lanelet2.core.LaneletMap) -> frozenset[tuple[int, int]]:
+    """(yield lanelet, right-of-way lanelet) id pairs of all ``right_of_way`` regulatory elements."""
+    out = set()
+    for reg in lmap.regulatoryElementLayer:
+        if reg.attributes["subtype"] == "right_of_way":
+            for y in reg.yieldLanelets():
+                for r in reg.rightOfWayLanelets():
+                    out.add((y.id, r.id))
+    return frozenset(out)
+
+
+def vehicle_rules() -> lanelet2.traffic_rules.TrafficRules:
+    """German traffic rules for vehicles (the rules DESIGN's route counts were found with)."""
+    return lanelet2.traffic_rules.create(Locations.Germany, Participants.Vehicle)
+
+
+def entries_and_exits(
+    lmap: lanelet2.core.LaneletMap, graph: lanelet2.routing.RoutingGraph
+) -> tuple[list[lanelet2.core.ConstLanelet], list[lanelet2.core.ConstLanelet]]:
+    """Lanelets without predecessor (entries) and without successor (exits), sorted by id."""
+    lls = sorted(lmap.laneletLayer, key=lambda ll: ll.id)
+    entries = [ll for ll in lls if len(graph.previous(ll)) == 0]
+    exits = [ll for ll in lls if len(graph.following(ll)) == 0]
+    return entries, exits
+
+
+def lanelet_paths(lmap: lanelet2.core.LaneletMap) -> list[list[lanelet2.core.ConstLanelet]]:
+    """Shortest lanelet path (lane changes allowed) of every connected (entry, exit) pair."""
+    rules = vehicle_rules()
+    graph = lanelet2.routing.RoutingGraph(lmap, rules)
+    entries, exits = entries_and_exits(lmap, graph)
+    paths = []
+    for a in entries:
+        for b in exits:
+            path = graph.shortestPath(a, b)
+            if path is not None:
+                paths.append(list(path))
+    return paths
+
+
+def _polyline(ls: lanelet2.core.ConstLineString3d) -> np.ndarray:
+    return np.array([(p.x, p.y) for p in ls], dtype=np.float64)
+
+
+def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, float]:
+    """Points every ``step`` m along a polyline (last point kept exactly); returns (points, length)."""
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-9])
+    xy = xy[keep]
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    length = float(cum[-1])
+    u = np.append(np.arange(0.0, length, step), length) if length > 0 else np.array([0.0])
+    return np.column_stack([np.interp(u, cum, xy[:, 0]), np.interp(u, cum, xy[:, 1])]), length
+
+
+def _moving_average(a: np.ndarray, half: int) -> np.ndarray:
+    """Centred moving average along axis 0 with edge padding (keeps the ends in place)."""
+    if half <= 0 or len(a) < 3:
+        return a.copy()
+    k = 2 * half + 1
+    pad = [(half, half)] + [(0, 0)] * (a.ndim - 1)
+    ap = np.pad(a, pad, mode="edge")
+    c = np.cumsum(ap, axis=0)
+    c = np.concatenate([np.zeros((1,) + a.shape[1:]), c], axis=0)
+    return (c[k:] - c[:-k]) / k
+
+
+class _Track:
+    """A lane-change-free run of successive lanelets, placed at parameter ``start`` (m)."""
+
+    def __init__(self, lanelets: list[lanelet2.core.ConstLanelet], start: float) -> None:
+        pts = np.concatenate([_polyline(ll.centerline) for ll in lanelets])
+        self.xy, self.length = _resample(pts, DS / 4)
+        self.start = start
+        self.cum = np.arange(len(self.xy)) * (DS / 4)
+        self.cum[-1] = self.length
+        lens = [lanelet2.geometry.length2d(ll) for ll in lanelets]
+        edges = np.concatenate([[0.0], np.cumsum(lens)]) * (self.length / max(sum(lens), 1e-9))
+        self.ranges = [(ll.id, start + edges[i], start + edges[i + 1]) for i, ll in enumerate(lanelets)]
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        """Points at parameters ``s`` (m); linear extrapolation along the end tangents."""
+        u = s - self.start
+        out = np.column_stack([np.interp(u, self.cum, self.xy[:, 0]), np.interp(u, self.cum, self.xy[:, 1])])
+        if len(self.xy) >= 2:
+            t0 = self.xy[1] - self.xy[0]
+            t1 = self.xy[-1] - self.xy[-2]
+            t0 = t0 / max(np.hypot(*t0), 1e-9)
+            t1 = t1 / max(np.hypot(*t1), 1e-9)
+            lo, hi = u < 0, u > self.length
+            out[lo] = self.xy[0] + u[lo, None] * t0
+            out[hi] = self.xy[-1] + (u[hi, None] - self.length) * t1
+        return out
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _stop_positions(xy: np.ndarray, lines: list[np.ndarray]) -> list[float]:
+    """Arc lengths (m) where a driving line sampled at ``DS`` crosses any of ``lines``."""
+    out = []
+    for line in lines:
+        for a, b in zip(line[:-1], line[1:]):
+            # Signed side of each driving-line point w.r.t. the stop-line segment a-b.
+            d = b - a
+            side = d[0] * (xy[:, 1] - a[1]) - d[1] * (xy[:, 0] - a[0])
+            idx = np.nonzero(np.sign(side[:-1]) * np.sign(side[1:]) < 0)[0]
+            for i in idx:
+                p = xy[i] + (xy[i + 1] - xy[i]) * side[i] / (side[i] - side[i + 1])
+                t = float(np.dot(p - a, d) / np.dot(d, d))
+                if -0.5 / np.hypot(*d) <= t <= 1.0 + 0.5 / np.hypot(*d):
+                    out.append(i * DS + DS * float(side[i] / (side[i] - side[i + 1])))
+    return out
+
+
+def all_way_stop_lines(lmap: lanelet2.core.LaneletMap) -> dict[int, list[np.ndarray]]:
+    """Stop lines (ref lines of ``all_way_stop`` elements) per lanelet id, as [n, 2] arrays (m)."""
+    out: dict[int, list[np.ndarray]] = {}
+    for reg in lmap.regulatoryElementLayer:
+        if reg.attributes["subtype"] != "all_way_stop":
+            continue
+        for ll, line in zip(reg.lanelets(), reg.stopLines()):
+            out.setdefault(ll.id, []).append(_polyline(line))
+    return out
+
+
+def build_route(
+    path: list[lanelet2.core.ConstLanelet],
+    graph: lanelet2.routing.RoutingGraph,
+    rules: lanelet2.traffic_rules.TrafficRules,
+    stop_lines: dict[int, list[np.ndarray]],
+) -> Route:
+    """Driving line, speed limit and stop lines of one lanelet path (see the module docstring)."""
+    # Split the path into lane-change-free tracks.
+    groups: list[list[lanelet2.core.ConstLanelet]] = [[path[0]]]
+    for a, b in zip(path[:-1], path[1:]):
+        rel = graph.routingRelation(a, b)
+        if rel == RelationType.Successor:
+            groups[-1].append(b)
+        else:
+            groups.append([b])
+    tracks: list[_Track] = []
+    centres: list[float] = []
+    for g in groups:
+        if not tracks:
+            tracks.append(_Track(g, 0.0))
+            continue
+        prev = tracks[-1]
+        # The first lanelet of the new track runs alongside the last lanelet of the previous one.
+        _, p0, p1 = prev.ranges[-1]
+        tracks.append(_Track(g, p0))
+        centres.append(0.5 * (p0 + p1))
+    total = tracks[-1].start + tracks[-1].length
+    n = max(int(np.ceil(total / (DS / 4))), 1)
+    s_par = np.linspace(0.0, total, n + 1)
+    xy = tracks[0].at(s_par)
+    half = LANE_CHANGE_LENGTH / 2
+    for k, c in enumerate(centres, start=1):
+        lo, hi = max(c - half, 0.0), min(c + half, total)
+        w = _smoothstep((s_par - lo) / max(hi - lo, 1e-9))
+        xy = xy + w[:, None] * (tracks[k].at(s_par) - tracks[k - 1].at(s_par))
+    xy = _moving_average(xy, int(round(SMOOTH_HALF_WIDTH / (DS / 4))))
+    # Map parameter -> arc length of the final line, then resample at DS.
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    s_of_par = lambda p: float(np.interp(p, s_par, cum))  # noqa: E731
+    line, length = _resample(xy, DS)
+    # Uniform spacing: drop the final, shorter step.
+    npts = int(np.floor(length / DS)) + 1
+    line = line[:npts]
+    tangent = np.gradient(line, axis=0)
+    heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
+    heading = _moving_average(heading, 2)
+    curv = np.gradient(heading) / DS
+    curv = _moving_average(curv, int(round(CURVATURE_SMOOTH_HALF_WIDTH / DS)))
+    ranges = tuple(
+        (lid, s_of_par(a), s_of_par(b)) for t in tracks for (lid, a, b) in t.ranges
+    )
+    s_grid = np.arange(npts) * DS
+    limit = np.full(npts, np.inf)
+    for ll in path:
+        lim = rules.speedLimit(ll).speedLimit / 3.6
+        for lid, a, b in ranges:
+            if lid == ll.id:
+                m = (s_grid >= a - 1e-6) & (s_grid <= b + 1e-6)
+                limit[m] = np.minimum(limit[m], lim)
+    limit[~np.isfinite(limit)] = np.nanmin(limit[np.isfinite(limit)])
+    lines = [ln for ll in path for ln in stop_lines.get(ll.id, [])]
+    stops = np.unique(np.round(np.array(_stop_positions(line, lines), dtype=np.float64), 2))
+    return Route(
+        entry=path[0].id,
+        exit=path[-1].id,
+        lanelets=tuple(ll.id for ll in path),
+        xy=line,
+        heading=heading,
+        curvature=curv,
+        speed_limit=limit,
+        lanelet_ranges=ranges,
+        stop_s=stops,
+    )
+
+
+def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
+    """All routes of ``lmap``; on the shared ZS map only those of ``scenario``'s direction.
+
+    See :data:`DIRECTION_SPLIT`: a route belongs to ZS0 when the cosine of its mean heading
+    is negative (westbound), to ZS2 when positive (eastbound).
+    """
+    rules = vehicle_rules()
+    graph = lanelet2.routing.RoutingGraph(lmap, rules)
+    entries, exits = entries_and_exits(lmap, graph)
+    stop_lines = all_way_stop_lines(lmap)
+    routes = []
+    for a in entries:
+        for b in exits:
+            path = graph.shortestPath(a, b)
+            if path is not None:
+                routes.append(build_route(list(path), graph, rules, stop_lines))
+    sign = DIRECTION_SPLIT.get(scenario)
+    if sign is not None:
+        routes = [r for r in routes if np.sign(np.cos(r.mean_heading)) == sign]
+    return RoadNetwork(
+        entries=tuple(ll.id for ll in entries),
+        exits=tuple(ll.id for ll in exits),
+        routes=routes,
+        yields=right_of_way_pairs(lmap),
+    )
+
+
+def speed_cap(route: Route, max_lateral_accel: float, comfortable_decel: float) -> np.ndarray:
+    """Braking-feasible speed envelope along ``route`` (m/s per sample).
+
+    The local cap is ``min(speed limit, sqrt(a_lat / kappa))`` with ``kappa`` from
+    :func:`peak_curvature` (at least ``|curvature|``); the envelope is the
+    largest speed from which every later cap is reachable braking at ``comfortable_decel``
+    (m/s^2): ``v(s) = min_{s' >= s} sqrt(cap(s')^2 + 2 b (s' - s))``.
+    """
+    cap = np.minimum(route.speed_limit, np.sqrt(max_lateral_accel / np.maximum(peak_curvature(route), 1e-6)))
+    env = cap.copy()
+    two_b_ds = 2.0 * comfortable_decel * DS
+    for i in range(len(env) - 2, -1, -1):
+        env[i] = min(env[i], np.sqrt(env[i + 1] ** 2 + two_b_ds))
+    return env
+
+
+def peak_curvature(route: Route) -> np.ndarray:
+    """Curvature magnitude for speed capping (1/m per sample): the larger of the smoothed
+    ``|curvature|`` and the heading change over ``PEAK_CURVATURE_WINDOW`` m, maximised over
+    +-``PEAK_CURVATURE_WINDOW`` m, so that short kinks where centrelines meet (which the
+    smoothed curvature averages away) also limit the speed."""
+    h = route.heading
+    half = max(int(round(PEAK_CURVATURE_WINDOW / (2 * DS))), 1)
+    hp = np.pad(h, half, mode="edge")
+    k = np.abs(hp[2 * half :] - hp[: -2 * half]) / (2 * half * DS)
+    k = np.maximum(k, np.abs(route.curvature))
+    kp = np.pad(k, 2 * half, mode="edge")
+    return np.max(np.stack([kp[i : i + len(k)] for i in range(4 * half + 1)]), axis=0)

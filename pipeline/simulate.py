@@ -1,0 +1,637 @@
+"""Traffic simulator writing INTERACTION v1.2 track files on the real lanelet2 maps.
+
+This is a **stand-in for the licensed INTERACTION tracks**, so that the pipeline runs end to end
+without them. It is a simple microscopic model on the maps' lanelet graph, not a claim about
+real driving behaviour.
+
+Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
+
+* **Routes** (:mod:`pipeline.routes`): lanelet2 ``RoutingGraph`` (German vehicle rules); entries
+  are lanelets without predecessor, exits without successor, one shortest path per connected
+  pair; lane changes are smooth blends between centrelines. On the shared ZS map, ZS0 keeps the
+  westbound routes (northern carriageway) and ZS2 the eastbound ones (southern carriageway).
+* **Arrivals**: a Poisson process per entry lanelet (``arrival_rate`` vehicles/s); an arrival
+  picks a route from that entry uniformly and waits until the entry is clear: gap to the
+  nearest vehicle ahead on the route at least ``s0 + v T``, and the newcomer must not appear
+  closer than ``s0 + v T`` ahead of any vehicle (as a virtual leader, see below). At most one
+  arrival per world enters per step (others stay due); a blocked one retries after 0.5 s.
+* **Vehicles**: length ~ U(``length``), width ~ U(``width``), desired speed = speed limit x a
+  normal factor (clipped to at most 1), IDM parameters per vehicle.
+* **Longitudinal motion**: Intelligent Driver Model, braking bounded by ``max_decel``
+  (8 m/s^2). The leader is the nearest vehicle ahead whose route shares lanelets with the
+  follower's route within ``lookahead`` m, the distance measured along the follower's route.
+  Routes that share no lanelet but whose driving lines converge to within 2 m at under 45
+  degrees (overlapping intersection lanelets), and the first metres after a diverge while the
+  lines are still within 2 m, count as shared too. Vehicles on other routes that converge on a
+  shared lanelet (merges, roundabout entries) are projected onto the follower's route by their
+  distance to the shared lanelet while both are within ``merge_zone`` m of it (virtual
+  leaders), so arrivals at a merge are ordered by who is nearer to it and the later one brakes
+  early and within ``max_decel``. Right of way (``right_of_way`` elements): a yielding vehicle
+  waits before the shared lanelet while a priority vehicle would reach it within
+  ``accept_gap`` s (gap acceptance), unless it can no longer stop; a priority vehicle ignores a
+  yielding one only while that one waits. A hard limit (a safety net that rarely acts) keeps
+  every vehicle at least 0.3 m behind a leader on the shared lanelets or at the merge point.
+* **Speed caps**: the speed limit of the lanelet (``speed_limit`` regulatory elements) and the
+  curvature (lateral acceleration at most ``max_lateral_accel`` using the peak curvature over
+  about 1 m, :func:`pipeline.routes.peak_curvature`), as a braking-feasible envelope so vehicles
+  slow down before curves; speeds never exceed the limit. Finite differences of ``vx, vy``
+  stay below 9 m/s^2 (checked by the tests for >= 99.9 % of steps).
+* **All-way stops** (MA, EP0): every vehicle stops with its front at the stop line, waits
+  ``stop_dwell`` s, then proceeds. There is no stop-order negotiation.
+* **Lateral motion**: a small smooth offset from the driving line (two sinusoids in arc length,
+  amplitude ``lateral_amplitude`` m each); heading ``psi_rad`` is the direction of motion of the
+  offset path, ``vx, vy`` its velocity (consistent with finite differences of x, y).
+* **Worlds**: a split simulates ``K`` independent replicas of the scenario in one set of arrays
+  (:class:`TrafficSim`; vehicles only interact within their world), ``K`` =
+  ``ceil(expected cases / windows_per_world)`` clipped to ``[1, max_worlds]``
+  (:func:`n_worlds_for`; expected cases = samples / 8 for train). The warm-up is paid once per
+  world. ``K`` depends on the requested count, so a larger request is not an extension of a
+  smaller one.
+* **Cases**: after ``warmup_s`` s, every world's continuous run is cut into disjoint 40-frame
+  windows (frame 1..40, ``timestamp_ms = 100 * frame_id``); every vehicle present in a window
+  is written for the frames it is present (track ids renumbered 1.. per case). Case ids follow
+  (window, world) order. Train: cases are cut until the number of training samples (cars with a
+  complete 40-frame track, at most 8 per case) reaches the requested count. Val: the requested
+  number of cases, each with at least one complete car. Windows without a complete car are
+  skipped. Train and val are independent runs.
+
+Limits: vehicles on crossing paths (routes that neither share a lanelet nor converge) ignore
+each other and may pass through one another inside intersections; no overtaking or
+discretionary lane changes, no pedestrians or cyclists, constant demand, equal demand on every
+entry lanelet, no traffic lights. On ZS0 the whole westbound carriageway (which bows south to
+y ~ 951 m mid-map) carries traffic, so only ~45 % of ZS0's targets fall in the y ~ 958-966 m
+band of the real data (median ~958 m); ZS2's match their band (y ~ 938-951 m). Randomness: one
+``numpy.random.Generator`` per (seed, scenario, split), so outputs are byte-identical for a
+seed and params.
+"""
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import lanelet2
+import numpy as np
+import polars as pl
+from scipy.spatial import cKDTree
+
+from pipeline.interaction import N_FRAMES
+from pipeline.routes import DS, RoadNetwork, Route, build_network, speed_cap
+
+DT = 0.1  #: simulation step (s), the INTERACTION frame interval
+MAX_TARGETS_PER_CASE = 8  #: training samples counted per case at most
+SPAWN_RETRY_S = 0.5  #: a blocked arrival tries again after this long (s)
+CONVERGE_DIST = 2.0  #: driving lines closer than this (m), at under 45 degrees, have converged
+STOP_LINE_GAP = 0.5  #: distance of the stopped front bumper before an all-way-stop line (m)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Knobs of the simulator (units in the names' comments); see ``simulate:`` in params.yaml."""
+
+    arrival_rate: float = 0.12  #: Poisson arrivals per entry lanelet (1/s)
+    warmup_s: float = 40.0  #: simulated time before the first case (s)
+    lookahead: float = 60.0  #: leader search distance along the route (m)
+    merge_zone: float = 30.0  #: distance before a shared lanelet within which converging vehicles interact (m)
+    accept_gap: float = 3.0  #: a yielding vehicle waits while a priority vehicle is this close in time (s)
+    max_lateral_accel: float = 2.5  #: curvature speed cap (m/s^2)
+    comfortable_decel: float = 2.0  #: IDM b and the braking envelope before curves (m/s^2)
+    max_decel: float = 8.0  #: physical braking limit (m/s^2)
+    max_accel: tuple[float, float] = (1.0, 2.0)  #: IDM a, uniform range (m/s^2)
+    time_headway: tuple[float, float] = (1.0, 1.8)  #: IDM T, uniform range (s)
+    min_gap: tuple[float, float] = (1.5, 3.0)  #: IDM s0, uniform range (m)
+    desired_speed_factor: tuple[float, float] = (0.9, 0.1)  #: mean, std of v0 / speed limit (clipped to [0.5, 1])
+    length: tuple[float, float] = (4.0, 5.5)  #: vehicle length, uniform range (m)
+    width: tuple[float, float] = (1.6, 2.1)  #: vehicle width, uniform range (m)
+    lateral_amplitude: float = 0.15  #: amplitude of each lateral sinusoid (m)
+    stop_dwell: float = 1.0  #: standstill time at an all-way stop line (s)
+    max_vehicles: int = 400  #: simultaneous vehicles per world at most (arrivals wait beyond)
+    hard_zone: float = 2.0  #: virtual leaders count for the no-overlap limit this close to the shared run (m)
+    max_worlds: int = 128  #: parallel replicas of the scenario simulated at once, at most
+    windows_per_world: int = 16  #: cases aimed at per world when choosing the number of worlds
+
+    @classmethod
+    def from_params(cls, section: dict[str, Any]) -> SimConfig:
+        """Config from the ``simulate`` params section (keys named like the fields; others ignored)."""
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name in section:
+                value = section[f.name]
+                kw[f.name] = tuple(float(x) for x in value) if isinstance(value, list) else value
+        return cls(**kw)
+
+
+def split_rng(seed: int, scenario: str, split: str) -> np.random.Generator:
+    """The generator of one (seed, scenario, split); stable across processes and platforms."""
+    return np.random.default_rng([int(seed), zlib.crc32(scenario.encode()), zlib.crc32(split.encode())])
+
+
+class _Tables:
+    """Routes as flat arrays for vectorised lookups."""
+
+    def __init__(self, routes: list[Route], yields: frozenset[tuple[int, int]], cfg: SimConfig) -> None:
+        n = [len(r.xy) for r in routes]
+        self.offset = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        self.npts = np.array(n, dtype=np.int64)
+        self.length = np.array([r.length for r in routes])
+        self.x = np.concatenate([r.xy[:, 0] for r in routes])
+        self.y = np.concatenate([r.xy[:, 1] for r in routes])
+        self.heading = np.concatenate([r.heading for r in routes])
+        self.curv = np.concatenate([r.curvature for r in routes])
+        self.env = np.concatenate([speed_cap(r, cfg.max_lateral_accel, cfg.comfortable_decel) for r in routes])
+        self.limit = np.concatenate([r.speed_limit for r in routes])
+        nstop = max([len(r.stop_s) for r in routes] + [1])
+        self.stops = np.full((len(routes), nstop + 1), np.inf)
+        for i, r in enumerate(routes):
+            self.stops[i, : len(r.stop_s)] = r.stop_s
+        pair = _pair_tables(routes, yields)
+        # Per run k: [K] lists of [R, R] arrays (contiguous, for cheap gathers).
+        self.off, self.b0, self.b1, self.prio = (
+            [np.ascontiguousarray(pair[name][:, :, k]) for k in range(pair["b0"].shape[2])]
+            for name in ("off", "b0", "b1", "prio")
+        )
+        # Per route pair, over its runs: bounds used to discard pairs that cannot interact.
+        valid = np.isfinite(pair["b0"])
+        self.has_run = valid.any(axis=2)  # [R, R]: the routes share lanelets
+        self.b0_min = pair["b0"].min(axis=2)
+        self.b0_max = np.where(valid, pair["b0"], -np.inf).max(axis=2)
+        self.b1_max = pair["b1"].max(axis=2)
+        self.off_min = np.where(valid, pair["off"], np.inf).min(axis=2)
+        self.off_max = np.where(valid, pair["off"], -np.inf).max(axis=2)
+        self.yields_any = (valid & (pair["prio"] < 0)).any(axis=2)
+
+    def index(self, route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat sample index (left neighbour) and interpolation weight of positions ``s`` (m)."""
+        f = np.clip(s, 0.0, None) / DS
+        i = np.minimum(f.astype(np.int64), self.npts[route] - 2)
+        return self.offset[route] + i, np.clip(f - i, 0.0, 1.0)
+
+    def lerp(self, arr: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return arr[idx] * (1.0 - w) + arr[idx + 1] * w
+
+
+def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dict[str, np.ndarray]:
+    """Shared runs of every route pair, as [R, R, K] arrays (padded with b0 = +inf).
+
+    For follower route a and other route b, run k covers positions ``b0 .. b1`` (m) on b (the
+    shared lanelets) and maps a position ``s_b`` to ``s_b + off`` on a. ``prio`` is +1 where a
+    reaches the run from a right-of-way lanelet and b from a yielding one (a ignores b's vehicles
+    not yet on the run), -1 in the opposite case (a yields to b's vehicles about to enter the run),
+    0 where the map says nothing (vehicles are ordered by their distance to the run).
+    """
+    ranges = [sorted(r.lanelet_ranges, key=lambda x: (x[1], x[2])) for r in routes]
+    by_id = [{lid: (a, b) for lid, a, b in rr} for rr in ranges]
+
+    def before(ia: int, s0: float) -> set[int]:
+        """Lanelets of route ia that end where position s0 begins (its approach)."""
+        return {lid for lid, a, b in ranges[ia] if abs(b - s0) < 1.0 and a < s0 - 1e-6}
+
+    runs: dict[tuple[int, int], list[list[float]]] = {}
+    for ia, ra in enumerate(by_id):
+        for ib, rb in enumerate(by_id):
+            shared = sorted((ra[lid][0], ra[lid][1], rb[lid][0], rb[lid][1]) for lid in ra.keys() & rb.keys())
+            out: list[list[float]] = []
+            for a0, a1, b0, b1 in shared:
+                off = a0 - b0
+                if out and abs(out[-1][0] - off) < 1.0 and b0 <= out[-1][2] + 1.0:
+                    out[-1][2] = max(out[-1][2], b1)
+                else:
+                    out.append([off, b0, b1, a0])
+            for run in out:
+                pa, pb = before(ia, run[3]), before(ib, run[1])
+                a_yields = any((x, y) in yields for x in pa for y in pb)
+                b_yields = any((y, x) in yields for x in pa for y in pb)
+                run.append(float(b_yields and not a_yields) - float(a_yields and not b_yields))
+            runs[ia, ib] = out
+    # Routes that share no lanelet but whose driving lines converge (overlapping lanelets of an
+    # intersection, e.g. a turn ending alongside a straight lane): the converged stretch counts
+    # as a shared run without priority.
+    trees = [cKDTree(r.xy) for r in routes]
+    for ia, ra_ in enumerate(routes):
+        for ib, rb_ in enumerate(routes):
+            if ia != ib:  # after a diverge, b's vehicles stay relevant while the lines are close
+                for run in runs[ia, ib]:
+                    j1 = int(np.ceil(run[2] / DS))
+                    if j1 < len(rb_.xy) - 1:
+                        d, _ = trees[ia].query(rb_.xy[j1:], distance_upper_bound=CONVERGE_DIST)
+                        far = ~np.isfinite(d)
+                        run[2] = max(run[2], (j1 + (int(np.argmax(far)) if far.any() else len(d))) * DS)
+            if ia == ib or runs[ia, ib]:
+                continue
+            d, jb = trees[ib].query(ra_.xy, distance_upper_bound=CONVERGE_DIST)
+            close = np.isfinite(d)
+            if not close.any():
+                continue
+            jb = np.where(close, jb, 0)
+            dpsi = np.abs(np.angle(np.exp(1j * (ra_.heading - rb_.heading[jb]))))
+            close &= dpsi < np.pi / 4
+            if not close.any():
+                continue
+            i0 = int(np.argmax(close))
+            i1 = i0 + int(np.argmin(close[i0:])) if not close[i0:].all() else len(close)
+            sa0, sb0, sb1 = i0 * DS, jb[i0] * DS, jb[i1 - 1] * DS
+            runs[ia, ib] = [[sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0]]
+    k = max([len(v) for v in runs.values()] + [1])
+    nr = len(routes)
+    tab = {
+        "off": np.zeros((nr, nr, k)),
+        "b0": np.full((nr, nr, k), np.inf),
+        "b1": np.full((nr, nr, k), -np.inf),
+        "prio": np.zeros((nr, nr, k)),
+    }
+    for (ia, ib), lst in runs.items():
+        for j, (o, lo, hi, _, prio) in enumerate(lst):
+            tab["off"][ia, ib, j], tab["b0"][ia, ib, j], tab["b1"][ia, ib, j] = o, lo, hi
+            tab["prio"][ia, ib, j] = prio
+    return tab
+
+
+class _Group:
+    """A set of vehicles (or would-be vehicles) for the pairwise interaction: world index (sorted
+    ascending for candidate sets), position s (m), route, length (m), speed (m/s), yielding-wait flag."""
+
+    __slots__ = ("w", "s", "r", "L", "v", "wait")
+
+    def __init__(self, w, s, r, L, v, wait=None) -> None:
+        self.w, self.s, self.r, self.L, self.v = w, s, r, L, v
+        self.wait = np.zeros(len(s), dtype=bool) if wait is None else wait
+
+
+def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np.ndarray, np.ndarray]:
+    """All (follower, candidate) index pairs in the same world; ``cw`` sorted ascending.
+
+    Pairs come out sorted by follower, then candidate (candidate order = slot order)."""
+    ws = np.arange(n_worlds)
+    start = np.searchsorted(cw, ws, "left")
+    cnt = (np.searchsorted(cw, ws, "right") - start)[fw]
+    ii = np.repeat(np.arange(len(fw)), cnt)
+    jj = np.arange(len(ii)) + np.repeat(start[fw] - (np.cumsum(cnt) - cnt), cnt)
+    return ii, jj
+
+
+class TrafficSim:
+    """Continuous simulation of ``n_worlds`` independent replicas ("worlds") of one road network.
+
+    All worlds share one set of flat slot arrays (slot = world * capacity + k, ``capacity =
+    cfg.max_vehicles``), so the per-step numpy overhead is paid once for all of them; vehicles
+    only ever interact with vehicles of their own world. The step has no Python loop over
+    vehicles or worlds.
+    """
+
+    def __init__(self, network: RoadNetwork, cfg: SimConfig, rng: np.random.Generator, n_worlds: int = 1) -> None:
+        if not network.routes:
+            raise ValueError("road network has no routes")
+        if n_worlds < 1:
+            raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
+        self.cfg, self.rng = cfg, rng
+        self.routes = network.routes
+        self.tab = _Tables(network.routes, network.yields, cfg)
+        entries = sorted({r.entry for r in network.routes})
+        per_entry = [[i for i, r in enumerate(network.routes) if r.entry == e] for e in entries]
+        self.entry_nroutes = np.array([len(p) for p in per_entry], dtype=np.int64)
+        self.entry_routes = np.zeros((len(entries), int(self.entry_nroutes.max())), dtype=np.int64)
+        for e, p in enumerate(per_entry):
+            self.entry_routes[e, : len(p)] = p
+        self.n_worlds, self.cap = int(n_worlds), int(cfg.max_vehicles)
+        self.time = 0.0
+        self.next_arrival = rng.exponential(1.0 / cfg.arrival_rate, (self.n_worlds, len(entries)))
+        self.pending_route = np.full((self.n_worlds, len(entries)), -1, dtype=np.int64)
+        c = self.n_worlds * self.cap
+        self.active = np.zeros(c, dtype=bool)
+        self.waiting = np.zeros(c, dtype=bool)  # yielding (waiting for a priority vehicle) in the last step
+        self.vid = np.zeros(c, dtype=np.int64)
+        self.route = np.zeros(c, dtype=np.int64)
+        self.s = np.zeros(c)
+        self.v = np.zeros(c)
+        self.next_stop = np.zeros(c, dtype=np.int64)
+        self.stop_timer = np.zeros(c)
+        # Per-vehicle constants: desired speed factor, IDM a, T, s0, size, lateral sinusoids.
+        self.v0f, self.a, self.T, self.s0 = (np.ones(c) for _ in range(4))
+        self.length, self.width = np.ones(c), np.ones(c)
+        self.lat_amp = np.zeros((c, 2))
+        self.lat_k = np.ones((c, 2))
+        self.lat_ph = np.zeros((c, 2))
+        self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
+
+    def _active_group(self) -> tuple[np.ndarray, _Group]:
+        idx = np.flatnonzero(self.active)
+        return idx, _Group(idx // self.cap, self.s[idx], self.route[idx], self.length[idx], self.v[idx], self.waiting[idx])
+
+    # ---------------------------------------------------------------- interaction
+    def _interact(self, f: _Group, c: _Group) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
+
+        Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
+        leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
+        is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
+        the follower is yielding. A follower never leads itself (strictly ahead).
+        """
+        t, cfg = self.tab, self.cfg
+        n = len(f.s)
+        gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
+        if n and len(c.s):
+            ii, jj = _same_world_pairs(f.w, c.w, self.n_worlds)
+            ra, rb = f.r[ii], c.r[jj]
+            sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
+            # Cheap bounds over the pair's runs first: most pairs cannot interact.
+            b0_min = t.b0_min[ra, rb]
+            lead = (sj + t.off_max[ra, rb] - si > 1e-6) & (sj + t.off_min[ra, rb] - si < cfg.lookahead)
+            lead &= (sj - hj <= t.b1_max[ra, rb]) & (sj >= b0_min - cfg.merge_zone)
+            yld = t.yields_any[ra, rb] & (sj - hj < t.b0_max[ra, rb] + 1.0) & (b0_min - sj < cfg.lookahead)
+            keep = np.flatnonzero(lead | yld)
+            ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
+            vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
+            d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
+            for off_k, b0_k, b1_k, prio_k in zip(t.off, t.b0, t.b1, t.prio):
+                off, b0, b1, prio = off_k[ra, rb], b0_k[ra, rb], b1_k[ra, rb], prio_k[ra, rb]
+                ahead = sj + off - si
+                a0 = b0 + off
+                on_run = sj >= b0
+                # Virtual leaders: a vehicle about to reach the shared run is projected onto the
+                # follower's route by its distance to the run while both are within merge_zone of
+                # it. A priority follower ignores a yielding vehicle only while that one waits.
+                near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | ~wj) & (si >= a0 - cfg.merge_zone)
+                ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
+                d_all = np.minimum(d_all, np.where(ok & (on_run | near), ahead, np.inf))
+                # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
+                real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
+                d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
+                # Yielding: wait before the run while a priority vehicle will reach it within
+                # accept_gap or is entering it; one that can no longer stop before the run with
+                # max_decel goes on.
+                eta = (b0 - sj) / np.maximum(vj, 1.0)
+                wait_gap = a0 - si - hi - 1.0
+                conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
+                conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
+                d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
+            best = np.full(n, np.inf)
+            np.minimum.at(best, ii, d_all)
+            np.minimum.at(hard, ii, d_hard)
+            np.minimum.at(wait, ii, d_wait)
+            # The leader: the first candidate (slot order) at the smallest distance.
+            sel = np.flatnonzero(np.isfinite(d_all) & (d_all == best[ii]))
+            sel = sel[np.concatenate([[True], ii[sel][1:] != ii[sel][:-1]])] if len(sel) else sel
+            fi, cj = ii[sel], jj[sel]
+            gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
+            v_l[fi] = c.v[cj]
+        use_wait = wait < gap
+        return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
+
+    # ---------------------------------------------------------------- dynamics
+    def step(self) -> None:
+        """Advance all vehicles by ``DT``, remove those past their exit, admit arrivals."""
+        cfg, t = self.cfg, self.tab
+        idx, grp = self._active_group()
+        if len(idx):
+            r, s, v, L = grp.r, grp.s, grp.v, grp.L
+            gap, v_l, hard_gap, waiting = self._interact(grp, grp)
+            stop_s = t.stops[r, self.next_stop[idx]]
+            stop_gap = stop_s - (s + 0.5 * L)
+            a, T, s0 = self.a[idx], self.T[idx], self.s0[idx]
+            fi, fw = t.index(r, s)
+            env = t.lerp(t.env, fi, fw)
+            v0 = np.maximum(np.minimum(self.v0f[idx] * t.lerp(t.limit, fi, fw), env), 0.5)
+            sqab = 2.0 * np.sqrt(a * cfg.comfortable_decel)
+            inter = np.zeros_like(v)
+            # The stop line is a standing obstacle approached to within STOP_LINE_GAP.
+            for g, vl, gmin in ((gap, v_l, s0), (stop_gap, np.zeros_like(v), STOP_LINE_GAP)):
+                star = gmin + np.maximum(v * T + v * (v - vl) / sqab, 0.0)
+                inter = np.maximum(inter, np.where(np.isfinite(g), (star / np.maximum(g, 0.1)) ** 2, 0.0))
+            acc = np.clip(a * (1.0 - (v / v0) ** 4 - inter), -cfg.max_decel, a)
+            v_new = np.clip(v + acc * DT, 0.0, env)
+            ds = 0.5 * (v + v_new) * DT
+            # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
+            # the shared lanelets, never past the stop line.
+            hard = np.minimum(np.maximum(hard_gap - 0.3, 0.0), np.where(np.isfinite(stop_gap), np.maximum(stop_gap, 0.0), np.inf))
+            clamp = ds > hard
+            ds = np.where(clamp, hard, ds)
+            v_new = np.where(clamp, np.clip(2.0 * ds / DT - v, 0.0, v_new), v_new)
+            # All-way stops: standing still close to the line for stop_dwell releases it.
+            at_line = np.isfinite(stop_gap) & (stop_gap < STOP_LINE_GAP + 1.0) & (v_new < 0.2)
+            timer = np.where(at_line, self.stop_timer[idx] + DT, self.stop_timer[idx])
+            done = timer >= cfg.stop_dwell
+            self.next_stop[idx] += done
+            self.stop_timer[idx] = np.where(done, 0.0, timer)
+            self.s[idx] = s + ds
+            self.v[idx] = v_new
+            self.waiting[idx] = waiting
+            self.active[idx] = self.s[idx] < t.length[r]
+            self.n_clamped = int(clamp.sum())
+        self.time += DT
+        self._arrivals()
+
+    def _arrivals(self) -> None:
+        """Admit due arrivals: at most one per world and step (the others stay due), vectorised."""
+        cfg, rng, t = self.cfg, self.rng, self.tab
+        due = self.next_arrival <= self.time
+        if not due.any():
+            return
+        need = np.flatnonzero(due & (self.pending_route < 0))
+        if len(need):
+            e = need % due.shape[1]
+            pick = rng.integers(0, self.entry_nroutes[e])
+            self.pending_route.flat[need] = self.entry_routes[e, pick]
+        wd = np.flatnonzero(due.any(axis=1))
+        ed = due[wd].argmax(axis=1)
+        route = self.pending_route[wd, ed]
+        n = len(wd)
+        length = rng.uniform(*cfg.length, n)
+        mean, std = cfg.desired_speed_factor
+        v0f = np.clip(rng.normal(mean, std, n), 0.5, 1.0)
+        T, s0 = rng.uniform(*cfg.time_headway, n), rng.uniform(*cfg.min_gap, n)
+        first = t.offset[route]
+        v = np.minimum(v0f * t.limit[first], t.env[first])
+        idx, act = self._active_group()
+        # The newcomer as a follower: room for it at the start of its route (it may enter slower).
+        new = _Group(wd, np.full(n, -0.01), route, length, v)
+        gap, v_l, _, waiting = self._interact(new, act)
+        short = gap < s0 + v * T
+        v = np.where(short, np.minimum(np.minimum(v, v_l), np.sqrt(2.0 * cfg.comfortable_decel * np.maximum(gap - s0, 0.0))), v)
+        ok = ~((gap < s0 + v * T) | (gap < s0))
+        # The newcomer as a leader: it must not appear closer than s0 + v T ahead of anyone
+        # (e.g. as a virtual leader projected onto a route it merges into).
+        sub = np.flatnonzero(np.isin(act.w, wd))
+        if len(sub):
+            fol = idx[sub]
+            g_back, _, _, _ = self._interact(
+                _Group(act.w[sub], act.s[sub], act.r[sub], act.L[sub], act.v[sub]),
+                _Group(wd, np.zeros(n), route, length, v, waiting),
+            )
+            bad = g_back < self.s0[fol] + self.v[fol] * self.T[fol]
+            ok[np.isin(wd, fol[bad] // self.cap)] = False
+        blocks = self.active.reshape(self.n_worlds, self.cap)[wd]
+        ok &= ~blocks.all(axis=1)
+        slot = wd * self.cap + blocks.argmin(axis=1)
+        self.next_arrival[wd[~ok], ed[~ok]] = self.time + SPAWN_RETRY_S  # blocked: try again later
+        if not ok.any():
+            return
+        slot, m = slot[ok], int(ok.sum())
+        self.pending_route[wd[ok], ed[ok]] = -1
+        self.next_arrival[wd[ok], ed[ok]] = self.time + rng.exponential(1.0 / cfg.arrival_rate, m)
+        self.active[slot], self.waiting[slot] = True, waiting[ok]
+        self.vid[slot] = self.n_spawned + np.arange(m)
+        self.n_spawned += m
+        self.route[slot], self.s[slot], self.v[slot] = route[ok], 0.0, v[ok]
+        self.next_stop[slot], self.stop_timer[slot] = 0, 0.0
+        self.v0f[slot], self.a[slot], self.T[slot], self.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
+        self.length[slot], self.width[slot] = length[ok], rng.uniform(*cfg.width, m)
+        self.lat_amp[slot] = rng.uniform(0.3, 1.0, (m, 2)) * cfg.lateral_amplitude
+        self.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
+        self.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
+
+    # ---------------------------------------------------------------- output
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Active vehicles now: world, id, x, y (m), vx, vy (m/s), psi (rad), length, width (m)."""
+        t = self.tab
+        idx = np.flatnonzero(self.active)
+        r, s, v = self.route[idx], self.s[idx], self.v[idx]
+        fi, fw = t.index(r, s)
+        px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
+        th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.curv, fi, fw)
+        amp, k, ph = self.lat_amp[idx], self.lat_k[idx], self.lat_ph[idx]
+        arg = k * s[:, None] + ph
+        d = (amp * np.sin(arg)).sum(axis=1)
+        dd = (amp * k * np.cos(arg)).sum(axis=1)
+        c, sn = np.cos(th), np.sin(th)
+        # Direction of motion of the offset path p + d n: (1 - kappa d) t + d' n.
+        ux = (1.0 - kappa * d) * c - dd * sn
+        uy = (1.0 - kappa * d) * sn + dd * c
+        return {
+            "world": idx // self.cap,
+            "vid": self.vid[idx],
+            "x": px - d * sn,
+            "y": py + d * c,
+            "vx": v * ux,
+            "vy": v * uy,
+            "psi": np.arctan2(uy, ux),
+            "length": self.length[idx],
+            "width": self.width[idx],
+        }
+
+
+def _window_cases(frames: list[dict[str, np.ndarray]], n_worlds: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Rows of one 40-frame window of every world, sorted by (world, track, frame), with
+    ``track`` renumbered 1.. per world in vehicle-id order, and the number of complete tracks
+    per world ([n_worlds])."""
+    cols = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+    cols["frame"] = np.concatenate([np.full(len(f["vid"]), i + 1, dtype=np.int64) for i, f in enumerate(frames)])
+    uniq, first, inv, counts = np.unique(cols["vid"], return_index=True, return_inverse=True, return_counts=True)
+    uw = cols["world"][first]
+    o = np.lexsort((uniq, uw))
+    rank = np.empty(len(uniq), dtype=np.int64)
+    rank[o] = np.arange(len(uniq)) - np.searchsorted(uw[o], uw[o], "left")
+    cols["track"] = rank[inv] + 1
+    order = np.lexsort((cols["frame"], cols["track"], cols["world"]))
+    complete = np.bincount(uw[counts == N_FRAMES], minlength=n_worlds)
+    return {k: v[order] for k, v in cols.items()}, complete
+
+
+def n_worlds_for(goal: int, per_case: float, cfg: SimConfig) -> int:
+    """Number of parallel worlds for a goal of ``goal`` samples (``per_case`` per case): enough
+    that every world yields about ``cfg.windows_per_world`` cases, at most ``cfg.max_worlds``."""
+    cases = goal / per_case
+    return int(np.clip(np.ceil(cases / cfg.windows_per_world), 1, cfg.max_worlds))
+
+
+def simulate_split(
+    network: RoadNetwork,
+    cfg: SimConfig,
+    rng: np.random.Generator,
+    *,
+    n_samples: int | None = None,
+    n_cases: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> pl.DataFrame:
+    """Cut cases from ``K`` parallel continuous runs until ``n_samples`` training samples or ``n_cases`` cases.
+
+    Exactly one of ``n_samples`` (train: complete cars, at most 8 per case) and ``n_cases`` (val)
+    is given. ``K`` (:func:`n_worlds_for`) depends on the goal and the config only. Windows are
+    taken in time order and, within one window, in world order; case ids 1, 2, ... follow that
+    order. ``progress`` is called with the increment of the goal (samples or cases) per window.
+    Returns the INTERACTION columns (see :func:`to_frame`).
+    """
+    if (n_samples is None) == (n_cases is None):
+        raise ValueError("give exactly one of n_samples and n_cases")
+    goal = n_samples if n_samples is not None else n_cases
+    assert goal is not None
+    n_worlds = n_worlds_for(goal, MAX_TARGETS_PER_CASE if n_samples is not None else 1, cfg)
+    sim = TrafficSim(network, cfg, rng, n_worlds)
+    for _ in range(int(round(cfg.warmup_s / DT))):  # once per world, all worlds at once
+        sim.step()
+    cases: list[dict[str, np.ndarray]] = []
+    reached = n_case = 0
+    idle = 0
+    while reached < goal:
+        frames = []
+        for _ in range(N_FRAMES):
+            sim.step()
+            frames.append(sim.snapshot())
+        if not sum(len(f["vid"]) for f in frames):
+            idle += 1
+            if idle > 1000:
+                raise ValueError("simulation produced no vehicles in 1000 windows; check arrival_rate")
+            continue
+        rows, complete = _window_cases(frames, n_worlds)
+        gain = np.minimum(complete, MAX_TARGETS_PER_CASE) if n_samples is not None else (complete > 0).astype(np.int64)
+        # Worlds in order until the goal is reached; windows without a complete car are skipped.
+        before = reached + np.cumsum(gain) - gain
+        take = (gain > 0) & (before < goal)
+        if not take.any():
+            continue
+        case_of_world = np.zeros(n_worlds, dtype=np.int64)
+        case_of_world[take] = n_case + np.arange(1, int(take.sum()) + 1)
+        keep = take[rows["world"]]
+        rows = {k: v[keep] for k, v in rows.items()}
+        rows["case"] = case_of_world[rows["world"]]
+        cases.append(rows)
+        inc = int(np.minimum(gain[take], goal - before[take]).sum())
+        n_case += int(take.sum())
+        reached += inc
+        if progress is not None:
+            progress(inc)
+    return to_frame(cases)
+
+
+def to_frame(cases: list[dict[str, np.ndarray]]) -> pl.DataFrame:
+    """INTERACTION-typed frame: case_id f64, track_id i64, frame_id i64, timestamp_ms i64,
+    agent_type str, x, y, vx, vy, psi_rad (rounded to 3 decimals), length, width (2 decimals)."""
+    cols = {k: np.concatenate([c[k] for c in cases]) for k in cases[0]}
+    return pl.DataFrame(
+        {
+            "case_id": cols["case"].astype(np.float64),
+            "track_id": cols["track"],
+            "frame_id": cols["frame"],
+            "timestamp_ms": cols["frame"] * 100,
+            "agent_type": np.full(len(cols["case"]), "car"),
+            "x": np.round(cols["x"], 3),
+            "y": np.round(cols["y"], 3),
+            "vx": np.round(cols["vx"], 3),
+            "vy": np.round(cols["vy"], 3),
+            "psi_rad": np.round(cols["psi"], 3),
+            "length": np.round(cols["length"], 2),
+            "width": np.round(cols["width"], 2),
+        }
+    )
+
+
+def simulate_scenario(
+    lmap: lanelet2.core.LaneletMap,
+    scenario: str,
+    n_train_samples: int,
+    n_val_cases: int,
+    seed: int,
+    cfg: SimConfig | None = None,
+    progress: Callable[[str, int], None] | None = None,
+) -> dict[str, pl.DataFrame]:
+    """Train and val track tables of one scenario: ``{"train": df, "val": df}``.
+
+    ``progress(split, increment)`` reports samples (train) or cases (val) as they are cut.
+    """
+    cfg = cfg or SimConfig()
+    network = build_network(lmap, scenario)
+    out = {}
+    for split, kw in (("train", {"n_samples": n_train_samples}), ("val", {"n_cases": n_val_cases})):
+        cb = (lambda k, sp=split: progress(sp, k)) if progress is not None else None
+        out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, **kw)
+    return out

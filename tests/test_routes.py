@@ -1,0 +1,51 @@
+"""Route extraction on the real maps: counts, geometry, speed limits, stop lines, ZS split."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.maps import load_scenario_map
+from pipeline.routes import DS, build_network, speed_cap
+from pipeline.tasks import TASKS
+
+MAPS = "data/maps"
+#: (entries, exits, routes) per map, as listed in DESIGN section 3.
+COUNTS = {"MA": (8, 7, 35), "FT": (7, 6, 42), "LN": (6, 7, 42), "ZS2": (7, 7, 23), "OF": (3, 3, 9),
+          "EP0": (8, 7, 37), "GL": (9, 8, 46)}
+
+
+@pytest.mark.parametrize("short", sorted(COUNTS))
+def test_route_counts(short: str) -> None:
+    task = next(t for t in TASKS if t.short == short)
+    lmap = load_scenario_map(MAPS, task.scenario)
+    net = build_network(lmap, "whole-map")  # no direction split
+    assert (len(net.entries), len(net.exits), len(net.routes)) == COUNTS[short]
+    for r in net.routes:
+        assert r.entry in net.entries and r.exit in net.exits
+        step = np.hypot(*np.diff(r.xy, axis=0).T)
+        assert np.allclose(step, DS, atol=0.02)
+        assert np.all(np.isfinite(r.speed_limit)) and np.all(r.speed_limit > 0)
+
+
+def test_zs_split_by_direction() -> None:
+    lmap = load_scenario_map(MAPS, "DR_CHN_Merging_ZS0")
+    zs0 = build_network(lmap, "DR_CHN_Merging_ZS0").routes
+    zs2 = build_network(lmap, "DR_CHN_Merging_ZS2").routes
+    assert len(zs0) + len(zs2) == 23 and zs0 and zs2
+    assert all(np.cos(r.mean_heading) < -0.9 for r in zs0)
+    assert all(np.cos(r.mean_heading) > 0.9 for r in zs2)
+    assert min(r.xy[:, 1].mean() for r in zs0) > max(r.xy[:, 1].mean() for r in zs2)
+
+
+def test_speed_limits_and_stop_lines() -> None:
+    ma = build_network(load_scenario_map(MAPS, "DR_USA_Intersection_MA"), "DR_USA_Intersection_MA")
+    limit = ma.routes[0].speed_limit
+    assert np.allclose(limit, 40 * 0.44704, atol=0.01)  # 40 mph sign
+    assert sum(len(r.stop_s) > 0 for r in ma.routes) >= len(ma.routes) // 2  # all-way stop
+    for r in ma.routes:
+        assert np.all((r.stop_s >= 0) & (r.stop_s <= r.length))
+        env = speed_cap(r, 2.5, 2.0)
+        assert np.all(env <= r.speed_limit + 1e-9)
+        assert np.all(env**2 * np.abs(r.curvature) <= 2.5 + 1e-6)
+    ft = build_network(load_scenario_map(MAPS, "DR_USA_Roundabout_FT"), "DR_USA_Roundabout_FT")
+    assert all(len(r.stop_s) == 0 for r in ft.routes) and ft.yields
