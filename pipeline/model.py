@@ -210,10 +210,17 @@ class HeatmapPredictor(nn.Module):
     def forward(self, batch: Batch) -> Tensor:
         """Logits ``[N, 174, 92]`` (float32) from ``raster``, ``agents`` and ``agents_valid``."""
         raster = batch["raster"]
-        n, _, height, width = raster.shape
+        n, c_in, height, width = raster.shape
         ctx = self.agents(batch["agents"], batch["agents_valid"])
         x = raster.to(ctx.dtype) / 255.0
-        x = self.stem(torch.cat([x, _coord_channels(n, height, width, x)], dim=1))
+        coords = _coord_channels(1, height, width, x)  # [1, 2, H, W], sample-independent
+        # The coordinate channels enter linearly (stem conv, first head layer): their contribution is
+        # computed once from the unbatched grid and broadcast, the same as concatenating them to every
+        # sample (and cheaper, in particular under vmap where it stays unbatched).
+        stem_conv, stem_norm, stem_act = self.stem
+        w = stem_conv.weight
+        x = F.conv2d(x, w[:, :c_in], padding=1) + F.conv2d(coords, w[:, c_in:], padding=1)
+        x = stem_act(stem_norm(x))
         skips = [x]
         for down in self.down:
             x = down(x)
@@ -223,10 +230,20 @@ class HeatmapPredictor(nn.Module):
             skip = skips[i]
             x = self.up[i](x)[..., : skip.shape[-2], : skip.shape[-1]]  # 2x up, cropped to the odd size
             x = self.up_film[i](self.up_conv[i](x + skip), ctx)
-        logits = self.head(torch.cat([x, _coord_channels(n, height, width, x)], dim=1))  # [N, 1, 2H, 2W]
+        # Head: 1 x 1 convolutions written as channel contractions (much faster than 1 x 1 conv kernels on CPU).
+        h0, _, h2, _ = self.head
+        c = x.shape[1]
+        w0 = h0.weight[:, :, 0, 0]
+        hid = torch.einsum("oc,nchw->nohw", w0[:, :c], x) + (
+            torch.einsum("oc,nchw->nohw", w0[:, c:], coords) + h0.bias[:, None, None]
+        )
+        sub = torch.einsum("oc,nchw->nohw", h2.weight[:, :, 0, 0], F.relu(hid)) + h2.bias[:, None, None]
+        # pixel shuffle (x2) by reshape/permute: sub-pixel (a, b) of cell (i, j) -> row 2i + a, column 2j + b
+        logits = sub.reshape(n, 2, 2, height, width).permute(0, 3, 1, 4, 2).reshape(n, 2 * height, 2 * width)
         if logits.shape[-2:] != (HEATMAP_H, HEATMAP_W):  # raster resolution other than 1 m
-            logits = F.interpolate(logits, size=(HEATMAP_H, HEATMAP_W), mode="bilinear", align_corners=False)
-        return logits.squeeze(1)
+            logits = F.interpolate(logits[:, None], size=(HEATMAP_H, HEATMAP_W), mode="bilinear", align_corners=False)
+            logits = logits[:, 0]
+        return logits
 
 
 # -- grid <-> metres --------------------------------------------------------------------------------
@@ -277,14 +294,18 @@ def focal_loss(
     """
     gauss = gaussian_heatmap(target_xy, sigma)
     row, col = metres_to_cells(target_xy)
-    rows = torch.arange(HEATMAP_H, device=logits.device)
-    cols = torch.arange(HEATMAP_W, device=logits.device)
-    pos = (rows[None, :, None] == row[:, None, None]) & (cols[None, None, :] == col[:, None, None])
-    log_p, log_1mp = F.logsigmoid(logits), F.logsigmoid(-logits)
-    p = torch.sigmoid(logits)
-    pos_term = (1.0 - p) ** alpha * log_p
-    neg_term = (1.0 - gauss) ** beta * p**alpha * log_1mp
-    return -torch.where(pos, pos_term, neg_term).sum(dim=(1, 2))
+    n = logits.shape[0]
+    flat = logits.reshape(n, HEATMAP_H * HEATMAP_W)
+    pos_idx = (row * HEATMAP_W + col)[:, None]  # [N, 1]
+    # Constant (label-only) weights: (1 - Y)^beta on the negatives, 0 on the positive pixel.
+    neg_weight = ((1.0 - gauss) ** beta).reshape(n, -1).scatter(1, pos_idx, 0.0)
+    log_1mp = F.logsigmoid(-flat)  # log(1 - p)
+    p = torch.exp(flat + log_1mp)  # sigmoid: log p = logit + log(1 - p)
+    p_alpha = p * p if alpha == 2.0 else p**alpha
+    neg = (neg_weight * p_alpha * log_1mp).sum(dim=1)
+    pos_logit = flat.gather(1, pos_idx)[:, 0]
+    pos = (torch.sigmoid(-pos_logit) ** alpha * F.logsigmoid(pos_logit))  # (1 - p)^alpha log p at the positive
+    return -(pos + neg)
 
 
 def task_loss(logits: Tensor, batch: Batch) -> Tensor:
