@@ -1,0 +1,67 @@
+"""GSS: gradient-based sample selection (Aljundi et al., 2019), with H2C's separation-buffer rule.
+
+The memory is :class:`h2c.buffers.SeparationBuffer` (paper Algorithm 1, GSS-greedy): each new
+sample is scored q = 1 + max cosine similarity between its task-loss gradient and the
+gradients of B = ``compare`` random memory samples, and admitted by the buffer's rule. Replay
+is mixed into the batch: the step minimises the mean task loss over ``concat(new, replay)``.
+
+One ``vmap`` per-sample-gradient pass over ``concat(new, memory draw)`` yields both the
+scores (its rows) and the training gradient (their weighted mean), so there is no second
+backward. The draw is ``max(compare, replay_batch)`` distinct memory samples: the first
+``replay_batch`` are replayed, the first ``compare`` are the comparison set. All gradients
+are taken at the parameters before the update. Departures from mammoth's GSS, following
+the paper: B memory samples are drawn per batch rather than GSS's separate comparison
+batches, and stored scores are not refreshed after admission.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from h2c.buffers import SeparationBuffer, separation_scores
+from h2c.grads import per_sample_grads, write_grad
+from h2c.interface import Batch, Learner, LossFn, batch_size, concat
+
+
+class GSS(Learner):
+    """Separation-buffer memory, replay mixed into the batch."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss_fn: LossFn,
+        *,
+        lr: float,
+        generator: torch.Generator,
+        buffer_size: int,
+        replay_batch: int,
+        compare: int,
+    ) -> None:
+        super().__init__(model, loss_fn, lr=lr, generator=generator)
+        self.memory = SeparationBuffer(buffer_size, generator, compare)
+        self.replay_batch = replay_batch
+
+    def observe(self, batch: Batch) -> float:
+        n, keys = batch_size(batch), list(batch)
+        slots = self.memory.random_slots(max(self.memory.compare, self.replay_batch))
+        drawn = slots.numel()
+        n_train, n_compare = min(drawn, self.replay_batch), min(drawn, self.memory.compare)
+        full = concat(batch, self.memory.get(slots), keys=keys) if drawn else batch
+        g = per_sample_grads(self.model, self.loss_fn, full)
+        weights = torch.zeros(n + drawn, dtype=g.grads.dtype, device=g.grads.device)
+        weights[: n + n_train] = 1.0 / (n + n_train)
+        self.optimizer.zero_grad(set_to_none=True)
+        write_grad(self.model, weights @ g.grads)
+        self.optimizer.step()
+        self.memory.add(batch, separation_scores(g.grads[:n], g.grads[n : n + n_compare]))
+        return float(weights @ g.losses)
+
+    def memory_sample_ids(self) -> Tensor:
+        if not len(self.memory):
+            return torch.empty(0, dtype=torch.long)
+        return self.memory.data["sample_id"][: len(self.memory)].cpu()
+
+    def buffers(self) -> dict[str, Any]:
+        return {"memory": self.memory}

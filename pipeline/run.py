@@ -1,0 +1,424 @@
+"""One run: a (method, seed, buffer size) over the task stream T1..Tn, checkpointed after every task.
+
+Protocol (paper): Adam, one pass per task (``epochs_per_task``), batches of ``batch_size``;
+after task c the model is evaluated on the test sets (val split) of tasks 1..c, filling row c
+of the matrices ``R_FDE``, ``R_MR`` (paper's box miss rate) and ``R_MR2m`` (public code's
+2 m miss rate). Groups I-IV are prefixes of the stream, so one sequential run yields all four.
+
+Randomness, so that groups are prefixes of one run and a resumed run equals an uninterrupted
+one: every stream is seeded from ``(seed, purpose, index)`` through numpy's ``SeedSequence``:
+
+* model initialisation: ``(seed, MODEL)`` only (torch's global RNG is seeded, the model is
+  built on the CPU, then moved to the device);
+* the learner's generator (replay draws, buffer decisions): ``(seed, LEARNER)``;
+* the order of task i: ``(seed, SHUFFLE, i)`` only; Joint's group of N tasks: ``(seed, JOINT, N)``.
+
+Sample ids: train row r of task i gets ``i * ID_STRIDE + r``, test row r gets
+``i * ID_STRIDE + TEST_OFFSET + r``; the run maps ids back to tasks (``id // ID_STRIDE``) to
+report the buffer composition; learners never decode them and never see a task id (A-GEM's
+``end_task`` receives the task's training data, not its index).
+
+Joint (``method="joint"``) is a run mode: for each group size N (the groups of
+``pipeline.tasks.GROUPS`` that fit in the stream, plus the full stream), a fresh Vanilla
+learner (same seeded initialisation) makes one pass over the shuffled union of tasks 1..N's
+training sets and is evaluated on their N test sets; only row N of the matrices is filled
+(other rows are ``null`` in metrics.json), and Joint's BWT is ``null`` (it has no diagonal).
+
+Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files atomic:
+
+* ``metrics.json`` (at the start and after each task): the R matrices (``null`` where not evaluated) and the per-group summaries
+  of :func:`pipeline.metrics.group_summary` for the groups completed so far;
+* ``buffer.json``: after each task, how many memory slots hold samples of each task;
+* ``run.json``: the params used, the environment, wall time per task;
+* ``checkpoint.pt``: model, optimiser, learner buffers and generator, torch RNG states, R so
+  far, the tasks done. A run restarted on the same directory resumes after its last
+  checkpoint and ends with exactly the numbers of an uninterrupted run (on the CPU).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, fields
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from torch import Tensor, nn
+
+from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
+from pipeline import metrics
+from pipeline.errors import InputError
+from pipeline.io import atomic_path, write_json
+from pipeline.learners import MEMORY_FREE, METHODS, make_learner
+from pipeline.loader import load_samples
+from pipeline.model import resolve_device, task_loss
+from pipeline.params import ParamsError, get
+from pipeline.tasks import GROUPS, TASKS, Task
+
+#: Sample-id stride per task (train row r of task i: ``i * ID_STRIDE + r``).
+ID_STRIDE = 10_000_000
+#: Offset of the test rows inside a task's id range.
+TEST_OFFSET = ID_STRIDE // 2
+JOINT = "joint"
+#: Every method a run accepts: the learners of :func:`pipeline.learners.make_learner` plus Joint.
+RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
+#: Matrix name in metrics.json -> metric key of :func:`pipeline.metrics.evaluate`.
+MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
+CHECKPOINT = "checkpoint.pt"
+
+# Purposes of the derived seeds.
+_MODEL, _LEARNER, _SHUFFLE, _JOINT = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training protocol (params.yaml ``train:``; its lists of methods/seeds/buffer sizes are the sweep's)."""
+
+    lr: float
+    batch_size: int
+    epochs_per_task: int
+    alpha: float
+    beta: float
+    compare: int
+    replay_batch: int
+    device: str
+    eval_batch_size: int
+    threads: int
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> TrainConfig:
+        values = {f.name: get(params, f"train.{f.name}") for f in fields(cls)}
+        for name in ("batch_size", "epochs_per_task", "compare", "replay_batch", "eval_batch_size", "threads"):
+            if not isinstance(values[name], int) or isinstance(values[name], bool) or values[name] < 1:
+                raise ParamsError(f"params.yaml: train.{name} must be a positive integer, got {values[name]!r}")
+        for name in ("lr", "alpha", "beta"):
+            if not isinstance(values[name], (int, float)) or isinstance(values[name], bool) or values[name] < 0:
+                raise ParamsError(f"params.yaml: train.{name} must be a non-negative number, got {values[name]!r}")
+        return cls(**values)
+
+
+@dataclass
+class TaskData:
+    """One task of the stream: its training set and its test set (val split), CPU tensors with sample ids."""
+
+    task: Task
+    train: Batch
+    test: Batch
+
+
+def check_method(method: str, buffer_size: int) -> None:
+    """Clear errors before any data is loaded: unknown method, or no memory for a replay method."""
+    if method not in RUN_METHODS:
+        raise ValueError(f"unknown method {method!r}; known methods: {', '.join(RUN_METHODS)}")
+    if method not in MEMORY_FREE and method != JOINT and buffer_size <= 0:
+        raise ValueError(f"method {method!r} replays a memory: buffer size must be positive, got {buffer_size}")
+
+
+def with_sample_ids(tensors: Batch, task_index: int, offset: int = 0) -> Batch:
+    """``tensors`` with ``sample_id`` = ``task_index * ID_STRIDE + offset + row``."""
+    n = batch_size(tensors)
+    if n > TEST_OFFSET:
+        raise InputError(f"task {TASKS[task_index].short}: {n} samples exceed the id range of a task")
+    ids = task_index * ID_STRIDE + offset + torch.arange(n, dtype=torch.long)
+    return {**tensors, "sample_id": ids}
+
+
+def task_of(sample_ids: Tensor) -> Tensor:
+    """The task index of each sample id (the run's id -> task mapping)."""
+    return sample_ids // ID_STRIDE
+
+
+def load_stream(samples_dir: Path, n_tasks: int) -> list[TaskData]:
+    """Tasks T1..T``n_tasks``: ``<samples_dir>/{train,val}/<SCENARIO>.parquet``."""
+    if not 1 <= n_tasks <= len(TASKS):
+        raise ValueError(f"number of tasks must be in 1..{len(TASKS)}, got {n_tasks}")
+    stream = []
+    for task in TASKS[:n_tasks]:
+        splits = {}
+        for split in ("train", "val"):
+            path = Path(samples_dir) / split / f"{task.scenario}.parquet"
+            if not path.is_file():
+                raise InputError(f"{path}: sample file not found; run `dvc repro preprocess` to create it")
+            splits[split] = load_samples(path).tensors
+        stream.append(
+            TaskData(task, with_sample_ids(splits["train"], task.index), with_sample_ids(splits["val"], task.index, TEST_OFFSET))
+        )
+    return stream
+
+
+def default_run_dir(runs_dir: Path, method: str, seed: int, buffer_size: int) -> Path:
+    return Path(runs_dir) / method / f"bs{buffer_size}" / f"seed{seed}"
+
+
+def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
+    """A 63-bit seed that depends only on ``(seed, purpose, index)``."""
+    return int(np.random.SeedSequence([seed, purpose, index]).generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+@contextlib.contextmanager
+def deterministic(threads: int) -> Iterator[None]:
+    """Deterministic kernels where torch has them and a fixed CPU thread count (float reductions
+    depend on it) for the duration of the block; the previous settings are restored afterwards."""
+    previous = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(),
+                torch.is_deterministic_algorithms_warn_only_enabled())
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous[0])
+        torch.use_deterministic_algorithms(previous[1], warn_only=previous[2])
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """One train-then-evaluate step of a run: train on ``train_tasks``, fill row ``row``."""
+
+    row: int
+    train_tasks: tuple[int, ...]
+    shuffle_seed: int
+    fresh: bool  # Joint: start from a freshly initialised model
+    label: str  # "T3 LN" (a task) or "T1-T5" (Joint's group)
+
+
+def _units(method: str, seed: int, n_tasks: int) -> list[_Unit]:
+    if method != JOINT:
+        return [
+            _Unit(i, (i,), derive_seed(seed, _SHUFFLE, i), False, f"T{i + 1} {TASKS[i].short}") for i in range(n_tasks)
+        ]
+    sizes = sorted({n for n in GROUPS.values() if n <= n_tasks} | {n_tasks})
+    return [_Unit(n - 1, tuple(range(n)), derive_seed(seed, _JOINT, n), True, f"T1-T{n}") for n in sizes]
+
+
+def environment(device: torch.device) -> dict[str, Any]:
+    """Versions, device and git commit (no host name)."""
+    versions = {}
+    for package in ("torch", "numpy", "polars", "pyarrow", "lanelet2"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    return {
+        "python": platform.python_version(),
+        **versions,
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or None,
+        "torch_threads": torch.get_num_threads(),
+        "git_commit": commit,
+    }
+
+
+def _to_device(obj: Any, device: torch.device) -> Any:
+    """Tensors of a loaded checkpoint onto ``device``, except generator states (CPU byte tensors)."""
+    if isinstance(obj, Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: v if k in ("generator", "torch_rng", "cuda_rng") else _to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to_device(v, device) for v in obj]
+    return obj
+
+
+def _number(value: float) -> float | None:
+    """JSON has no NaN: not-evaluated entries (and Joint's BWT) become ``null``."""
+    return None if np.isnan(value) else float(value)
+
+
+def _matrix_json(matrix: Tensor) -> list[list[float | None]]:
+    return [[_number(v) for v in row] for row in matrix.tolist()]
+
+
+class Run:
+    """A run of ``method`` with ``seed`` and ``buffer_size`` over ``stream``, written to ``out_dir``.
+
+    ``model_factory`` builds the (untrained) predictor on the CPU; it is called after torch's
+    global RNG has been seeded from ``seed``. ``params`` is recorded in run.json and, with the
+    rest of the configuration, identifies the run: resuming from a checkpoint written with a
+    different configuration is an error.
+    """
+
+    def __init__(
+        self,
+        method: str,
+        seed: int,
+        buffer_size: int,
+        stream: list[TaskData],
+        cfg: TrainConfig,
+        out_dir: Path,
+        model_factory: Callable[[], nn.Module],
+        *,
+        loss_fn: LossFn = task_loss,
+        params: dict[str, Any] | None = None,
+        progress: bool = True,
+    ) -> None:
+        check_method(method, buffer_size)
+        if not stream:
+            raise ValueError("empty task stream")
+        self.method, self.seed, self.buffer_size = method, seed, buffer_size
+        self.stream, self.cfg, self.out_dir = stream, cfg, Path(out_dir)
+        self.model_factory, self.loss_fn = model_factory, loss_fn
+        self.params = params or {}
+        self.show_progress = progress
+        try:
+            self.device = resolve_device(cfg.device)
+        except RuntimeError:
+            raise ParamsError(f"params.yaml: train.device {cfg.device!r} is not a device (auto, cpu, cuda[:i])") from None
+        self.n = len(stream)
+        self.units = _units(method, seed, self.n)
+        self.identity = {
+            "method": method,
+            "seed": seed,
+            "buffer_size": buffer_size,
+            "train": asdict(cfg),
+            "params": self.params,
+        }
+
+    # -- state ----------------------------------------------------------------------------------
+    def _fresh_learner(self) -> Learner:
+        torch.manual_seed(derive_seed(self.seed, _MODEL))
+        model = self.model_factory().to(self.device)
+        generator = torch.Generator().manual_seed(derive_seed(self.seed, _LEARNER))
+        return make_learner(
+            "vanilla" if self.method == JOINT else self.method,
+            model,
+            self.loss_fn,
+            lr=self.cfg.lr,
+            generator=generator,
+            buffer_size=self.buffer_size,
+            alpha=self.cfg.alpha,
+            beta=self.cfg.beta,
+            replay_batch=self.cfg.replay_batch,
+            compare=self.cfg.compare,
+        )
+
+    def _checkpoint_state(self, learner: Learner, done: int) -> dict[str, Any]:
+        return {
+            "identity": self.identity,
+            "units": [u.row for u in self.units[:done]],  # rows done; the next unit is units[done]
+            "learner": learner.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "R": {name: m.clone() for name, m in self.R.items()},
+            "wall_time_s": list(self.wall),
+            "composition": list(self.composition),
+        }
+
+    def _resume(self, learner: Learner) -> int:
+        """Restore the last checkpoint of ``out_dir`` (if any); returns the number of units already done."""
+        path = self.out_dir / CHECKPOINT
+        if not path.is_file():
+            return 0
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["identity"] != self.identity:
+            keys = sorted(k for k in self.identity if state["identity"].get(k) != self.identity[k])
+            raise InputError(
+                f"{path}: checkpoint of a different run configuration (differs in: {', '.join(keys)}); "
+                "remove the run directory or choose another --out"
+            )
+        rows = state["units"]
+        if rows != [u.row for u in self.units[: len(rows)]]:
+            raise InputError(f"{path}: checkpoint covers tasks {rows}, not a prefix of this run's {self.n} tasks")
+        learner.load_state_dict(_to_device(state["learner"], self.device))
+        torch.set_rng_state(state["torch_rng"])
+        if state["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        for name, old in state["R"].items():
+            for row in rows:
+                self.R[name][row, : row + 1] = old[row, : row + 1]
+        self.wall, self.composition = list(state["wall_time_s"]), list(state["composition"])
+        return len(rows)
+
+    # -- the loop -------------------------------------------------------------------------------
+    def execute(self) -> dict[str, Any]:
+        """Train and evaluate the remaining tasks; returns the content of metrics.json."""
+        with deterministic(self.cfg.threads):
+            return self._execute()
+
+    def _execute(self) -> dict[str, Any]:
+        self.R = {name: torch.full((self.n, self.n), float("nan"), dtype=torch.float64) for name in MATRICES}
+        self.wall: list[dict[str, float]] = []
+        self.composition: list[dict[str, Any]] = []
+        learner = self._fresh_learner()
+        start = self._resume(learner)
+        env = environment(self.device)
+        summary = self._write_outputs(start, env)
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, disable=not self.show_progress) as progress:
+            for k in range(start, len(self.units)):
+                unit = self.units[k]
+                t0 = time.perf_counter()
+                if unit.fresh:
+                    learner = self._fresh_learner()
+                self._train(learner, unit, progress)
+                if learner.task_based:
+                    learner.end_task(self.stream[unit.row].train)
+                t1 = time.perf_counter()
+                self._evaluate(learner.model, unit.row)
+                self.wall.append({"train_s": t1 - t0, "eval_s": time.perf_counter() - t1})
+                self.composition.append(self._composition(learner, unit.row))
+                with atomic_path(self.out_dir / CHECKPOINT) as tmp:
+                    torch.save(self._checkpoint_state(learner, k + 1), tmp)
+                summary = self._write_outputs(k + 1, env)
+        return summary
+
+    def _train(self, learner: Learner, unit: _Unit, progress: Progress) -> None:
+        parts = [self.stream[i].train for i in unit.train_tasks]
+        data = {k: v.to(self.device) for k, v in (concat(*parts) if len(parts) > 1 else parts[0]).items()}
+        n, bs = batch_size(data), self.cfg.batch_size
+        steps = self.cfg.epochs_per_task * -(-n // bs)
+        bar = progress.add_task(f"{self.method} {unit.label}", total=steps)
+        generator = torch.Generator().manual_seed(unit.shuffle_seed)
+        learner.model.train()
+        for _ in range(self.cfg.epochs_per_task):
+            order = torch.randperm(n, generator=generator).to(self.device)
+            for s in range(0, n, bs):
+                learner.observe(select(data, order[s : s + bs]))
+                progress.advance(bar)
+
+    def _evaluate(self, model: nn.Module, row: int) -> None:
+        """Row ``row`` of the R matrices: the model on the test sets of tasks 1..row+1."""
+        for i in range(row + 1):
+            result = metrics.evaluate(model, self.stream[i].test, batch_size=self.cfg.eval_batch_size, device=self.device)
+            for name, key in MATRICES.items():
+                self.R[name][row, i] = float(result[key])
+
+    def _composition(self, learner: Learner, row: int) -> dict[str, Any]:
+        counts = torch.bincount(task_of(learner.memory_sample_ids()), minlength=self.n).tolist()
+        return {"after": self.stream[row].task.short, "slots": {t.task.short: c for t, c in zip(self.stream, counts)}}
+
+    def _write_outputs(self, done: int, env: dict[str, Any]) -> dict[str, Any]:
+        shorts = [t.task.short for t in self.stream]
+        rows = {u.row for u in self.units[:done]}
+        done_groups = {name: size for name, size in GROUPS.items() if size - 1 in rows}
+        R = {name: m.numpy() for name, m in self.R.items()}
+        groups = metrics.group_summary(R["R_FDE"], R["R_MR"], done_groups, R["R_MR2m"]) if done_groups else {}
+        summary = {
+            "method": self.method,
+            "seed": self.seed,
+            "buffer_size": self.buffer_size,
+            "tasks": shorts,
+            "rows_done": sorted(rows),
+            **{name: _matrix_json(m) for name, m in self.R.items()},
+            "groups": {g: {k: _number(v) for k, v in values.items()} for g, values in groups.items()},
+        }
+        write_json(self.out_dir / "metrics.json", summary)
+        write_json(self.out_dir / "buffer.json", {"tasks": shorts, "after_each_task": self.composition})
+        write_json(
+            self.out_dir / "run.json",
+            {"config": self.identity, "environment": env, "wall_time_s": dict(zip((u.label for u in self.units), self.wall))},
+        )
+        return summary

@@ -1,0 +1,55 @@
+"""Stage ``train``: one run of (method, seed, buffer size) over the task stream T1..T8.
+
+Reads params ``data.samples_dir``, ``model`` and ``train``; writes the run directory described
+in :mod:`pipeline.run` (default ``<train.runs_dir>/<method>/bs<buffer>/seed<seed>/``). Re-running
+the same command on a killed run resumes from its last checkpoint.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.errors import clean_errors
+from pipeline.model import HeatmapPredictor, ModelConfig
+from pipeline.params import get, load_params
+from pipeline.run import Run, TrainConfig, check_method, default_run_dir, load_stream
+from pipeline.tasks import TASKS
+
+
+@clean_errors
+def main(
+    params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
+    method: str = typer.Option(..., "--method", help="vanilla, er, der, derpp, gss, agem, h2c, h2c_sp_only, h2c_cp_only or joint."),
+    seed: int = typer.Option(..., "--seed", help="Seed of model initialisation, task order and replay draws."),
+    buffer_size: int = typer.Option(..., "--buffer-size", help="Total memory of the method (ignored by vanilla/joint)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", help=f"Run only the first N tasks (default: all {len(TASKS)})."),
+) -> None:
+    """Train ``method`` over the task stream, evaluating after each task; checkpointed and resumable."""
+    check_method(method, buffer_size)
+    p = load_params(params)
+    cfg = TrainConfig.from_params(p)
+    model_cfg = ModelConfig.from_params(p)
+    stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
+    in_channels = stream[0].train["raster"].shape[1]
+    out_dir = out if out is not None else default_run_dir(Path(get(p, "train.runs_dir")), method, seed, buffer_size)
+    used = {"data": {"samples_dir": str(get(p, "data.samples_dir"))}, "model": model_cfg.as_dict()}
+    summary = Run(
+        method, seed, buffer_size, stream, cfg, out_dir, lambda: HeatmapPredictor(model_cfg, in_channels), params=used
+    ).execute()
+    table = Table(title=f"{method} seed {seed} buffer {buffer_size}: after T{summary['rows_done'][-1] + 1}")
+    for column in ("task", "FDE (m)", "MR", "MR 2 m"):
+        table.add_column(column)
+    last = summary["rows_done"][-1]
+    for i, short in enumerate(summary["tasks"][: last + 1]):
+        table.add_row(short, *(f"{summary[name][last][i]:.3f}" for name in ("R_FDE", "R_MR", "R_MR2m")))
+    Console().print(table)
+    Console().print(f"run directory: {out_dir}")
+
+
+if __name__ == "__main__":
+    typer.run(main)
