@@ -36,14 +36,15 @@ from pipeline.tasks import TASKS
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _simulate(raw: Path, maps_dir: Path, scenario: str, short: str, profile: dict, seed: int, queue: mp.Queue) -> None:
+def _simulate(raw: Path, maps_dir: Path, scenario: str, short: str, section: dict, profile: dict, queue: mp.Queue) -> None:
+    from pipeline.interaction import write_tracks
     from pipeline.maps import load_scenario_map
-    from pipeline.simulate import simulate_scenario, write_csv
+    from pipeline.simulate import SimConfig, simulate_scenario
 
-    out = simulate_scenario(load_scenario_map(maps_dir, scenario), scenario,
-                            profile["train_samples"][short], profile["val_cases"][short], seed)
+    out = simulate_scenario(load_scenario_map(maps_dir, scenario), scenario, profile["train_samples"][short],
+                            profile["val_cases"][short], int(section["seed"]), SimConfig.from_params(section))
     for split, df in out.items():
-        write_csv(df, raw / split / f"{scenario}_{split}.csv")
+        write_tracks(df, raw / split / f"{scenario}_{split}.csv", float_precision=3)
     queue.put({})
 
 
@@ -115,7 +116,7 @@ def main(
         if raw is None:
             for t in tasks:
                 start = time.perf_counter()
-                _in_child(_simulate, raw_dir, maps_dir, t.scenario, t.short, prof, int(get(p, "simulate.seed")))
+                _in_child(_simulate, raw_dir, maps_dir, t.scenario, t.short, get(p, "simulate"), prof)
                 console.print(f"simulated {t.short} in {time.perf_counter() - start:.1f} s")
         if tile > 1:
             for t in tasks:

@@ -58,8 +58,10 @@ class Learner:
         """Task-boundary hook, used only by task-based methods; ``task_data`` is the task's training set."""
 
     def memory_sample_ids(self) -> Tensor:
-        """``sample_id`` of every sample held in memory (empty for memory-free methods)."""
-        return torch.empty(0, dtype=torch.long)
+        """``sample_id`` of every occupied slot of :meth:`buffers`, in their order (CPU int64; a
+        sample held in two buffers appears twice; empty for memory-free methods)."""
+        ids = [buf.data["sample_id"][: len(buf)].cpu() for buf in self.buffers().values() if len(buf)]
+        return torch.cat(ids) if ids else torch.empty(0, dtype=torch.long)
 
     def _sgd_step(self, loss: Tensor) -> float:
         self.optimizer.zero_grad(set_to_none=True)

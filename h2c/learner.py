@@ -147,11 +147,7 @@ class H2C(Learner):
             q = separation_scores(new_grads, memory_grads)
         return self._sgd_step(loss), logits.detach(), q
 
-    def memory_sample_ids(self) -> Tensor:
-        """``sample_id`` of every occupied slot, M_sp first then M_cp (a sample held in both appears twice)."""
-        ids = [buf.data["sample_id"][: len(buf)].cpu() for buf in self.buffers().values() if len(buf)]
-        return torch.cat(ids) if ids else torch.empty(0, dtype=torch.long)
-
     def buffers(self) -> dict[str, MemoryBuffer]:
+        """M_sp then M_cp (those in use); :meth:`memory_sample_ids` lists their samples in this order."""
         named: dict[str, MemoryBuffer | None] = {"separation": self.separation, "completion": self.completion}
         return {name: buf for name, buf in named.items() if buf is not None}

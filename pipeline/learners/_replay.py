@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from h2c.buffers import ReservoirBuffer
 from h2c.interface import Learner, LossFn
@@ -30,11 +30,6 @@ class ReservoirLearner(Learner):
         super().__init__(model, loss_fn, lr=lr, generator=generator)
         self.memory = ReservoirBuffer(buffer_size, generator)
         self.replay_batch = replay_batch
-
-    def memory_sample_ids(self) -> Tensor:
-        if not len(self.memory):
-            return torch.empty(0, dtype=torch.long)
-        return self.memory.data["sample_id"][: len(self.memory)].cpu()
 
     def buffers(self) -> dict[str, Any]:
         return {"memory": self.memory}

@@ -84,11 +84,6 @@ class AGEM(Learner):
         if n:
             self.memory.write(torch.arange(n), stored, torch.arange(n))
 
-    def memory_sample_ids(self) -> Tensor:
-        if not len(self.memory):
-            return torch.empty(0, dtype=torch.long)
-        return self.memory.data["sample_id"][: len(self.memory)].cpu()
-
     def buffers(self) -> dict[str, Any]:
         return {"memory": self.memory}
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from h2c.buffers import SeparationBuffer, separation_scores
 from h2c.grads import per_sample_grads, write_grad
@@ -57,11 +57,6 @@ class GSS(Learner):
         self.optimizer.step()
         self.memory.add(batch, separation_scores(g.grads[:n], g.grads[n : n + n_compare]))
         return float(weights @ g.losses)
-
-    def memory_sample_ids(self) -> Tensor:
-        if not len(self.memory):
-            return torch.empty(0, dtype=torch.long)
-        return self.memory.data["sample_id"][: len(self.memory)].cpu()
 
     def buffers(self) -> dict[str, Any]:
         return {"memory": self.memory}
