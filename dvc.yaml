@@ -8,6 +8,8 @@ stages:
       deps:
         - pipeline/simulate.py
         - pipeline/routes.py
+        - pipeline/maps.py
+        - pipeline/interaction.py
         - pipeline/stages/simulate.py
         - ${data.maps_dir}/${item}.osm
       params:
@@ -26,6 +28,7 @@ stages:
         - pipeline/samples.py
         - pipeline/raster.py
         - pipeline/frames.py
+        - pipeline/maps.py
         - pipeline/stages/preprocess.py
         - ${data.raw_root}/train/${item}_train.csv
         - ${data.raw_root}/val/${item}_val.csv
