@@ -60,13 +60,14 @@ def flat_grad(model: nn.Module) -> Tensor:
     )
 
 
-def write_grad(model: nn.Module, flat: Tensor) -> None:
-    """Set each trainable parameter's ``.grad`` from the flat vector ``flat`` [P]."""
+def write_grad(model: nn.Module, flat: Tensor, accumulate: bool = False) -> None:
+    """Set (or, with ``accumulate``, add to) each trainable parameter's ``.grad`` from the flat vector ``flat`` [P]."""
     params = list(trainable(model).values())
     total = sum(p.numel() for p in params)
     if total != flat.numel():
         raise ValueError(f"flat gradient has {flat.numel()} elements, the model has {total} trainable")
     offset = 0
     for p in params:
-        p.grad = flat[offset : offset + p.numel()].view_as(p)
+        part = flat[offset : offset + p.numel()].view_as(p)
+        p.grad = p.grad + part if accumulate and p.grad is not None else part
         offset += p.numel()

@@ -16,10 +16,12 @@ trained with; for a sample just inserted it equals its task-loss gradient (its l
 equal ``logits_init``).
 
 Fused path (default): per-sample gradients are computed once, with ``vmap``, for the
-concatenation [S ; R_sp ; R_cp]; the scores come from its rows and the training gradient
-is their weighted sum, written into ``.grad`` before the Adam step (no second backward).
-The plain path (``fused=False``) does an ordinary backward of L plus separate per-sample
-gradients for the scores; both give the same result up to float rounding.
+samples that are scored, the concatenation [S ; R_sp]; the scores come from its rows and
+their weighted sum is their part of the training gradient (no second backward over them).
+The completion term needs no per-sample gradients: one ordinary backward over R_cp adds its
+part. The plain path (``fused=False``, and the completion-only ablation, which scores
+nothing) does an ordinary backward of L plus, when there is a separation buffer, separate
+per-sample gradients for the scores; both paths give the same result up to float rounding.
 
 Departures of the public reference code, where this follows the paper: the separation
 score compares against B = ``compare`` memory samples (the code: one); memory labels are
@@ -79,7 +81,7 @@ class H2C(Learner):
         """One step on ``batch`` plus replay, then insertion into the buffers; returns L (float)."""
         sp, n_sp_train, n_compare = self._draw_separation()
         cp = self.completion.sample(self.replay_batch) if self.completion is not None else {}
-        step = self._fused_step if self.fused else self._plain_step
+        step = self._fused_step if self.fused and self.separation is not None else self._plain_step
         loss, logits, q = step(batch, sp, n_sp_train, n_compare, cp)
         new = {**batch, LOGITS_INIT: logits}
         if self.separation is not None:
@@ -99,32 +101,33 @@ class H2C(Learner):
     def _fused_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
     ) -> tuple[float, Tensor, Tensor]:
-        n = batch_size(batch)
-        n_sp, n_cp = (batch_size(sp) if sp else 0), (batch_size(cp) if cp else 0)
+        n, n_sp = batch_size(batch), (batch_size(sp) if sp else 0)
+        self.optimizer.zero_grad(set_to_none=True)
+        cp_loss = 0.0
+        if cp:  # completion term: one ordinary backward, its gradient lands in .grad first
+            term = self.beta * self.replay_loss(self.model(cp), cp).mean()
+            term.backward()
+            cp_loss = float(term.detach())
         weights = [torch.full((n,), 1.0 / n)]
-        if n_sp + n_cp == 0:
-            big, loss_fn = batch, self.loss_fn
-        else:
-            memory = [m for m in (sp, cp) if m]
-            init_shape = memory[0][LOGITS_INIT].shape[1:]
+        if n_sp:
+            device = sp[LOGITS_INIT].device
             new = {
                 **batch,
-                LOGITS_INIT: memory[0][LOGITS_INIT].new_zeros((n, *init_shape)),  # unused: weight 0
-                REPLAY_WEIGHT: torch.zeros(n, device=memory[0][LOGITS_INIT].device),
+                LOGITS_INIT: sp[LOGITS_INIT].new_zeros((n, *sp[LOGITS_INIT].shape[1:])),  # unused: weight 0
+                REPLAY_WEIGHT: torch.zeros(n, device=device),
             }
-            mem = [{**m, REPLAY_WEIGHT: torch.ones(batch_size(m), device=m[LOGITS_INIT].device)} for m in memory]
-            big, loss_fn = concat(new, *mem, keys=list(new)), self.mixed_loss
-            if n_sp:
-                train = torch.full((n_sp_train,), self.alpha / n_sp_train)
-                weights.append(torch.cat([train, torch.zeros(n_sp - n_sp_train)]))  # compare-only: weight 0
-            if n_cp:
-                weights.append(torch.full((n_cp,), self.beta / n_cp))
-        g = per_sample_grads(self.model, loss_fn, big)
+            memory = {**sp, REPLAY_WEIGHT: torch.ones(n_sp, device=device)}
+            scored, loss_fn = concat(new, memory, keys=list(new)), self.mixed_loss
+            train = torch.full((n_sp_train,), self.alpha / n_sp_train)
+            weights.append(torch.cat([train, torch.zeros(n_sp - n_sp_train)]))  # compare-only: weight 0
+        else:
+            scored, loss_fn = batch, self.loss_fn
+        g = per_sample_grads(self.model, loss_fn, scored)
         w = torch.cat(weights).to(g.grads)
-        write_grad(self.model, w @ g.grads)
+        write_grad(self.model, w @ g.grads, accumulate=True)
         self.optimizer.step()
         q = separation_scores(g.grads[:n], g.grads[n : n + n_compare])
-        return float(w @ g.losses), g.logits[:n], q
+        return float(w @ g.losses) + cp_loss, g.logits[:n], q
 
     def _plain_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
