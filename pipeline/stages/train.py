@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import clean_errors
-from pipeline.model import HeatmapPredictor, ModelConfig
+from pipeline.model import HeatmapPredictor, ModelConfig, count_parameters
 from pipeline.params import get, load_params
 from pipeline.run import Run, TrainConfig, check_method, default_run_dir, load_stream
 from pipeline.tasks import TASKS
@@ -37,7 +37,12 @@ def main(
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]
     out_dir = out if out is not None else default_run_dir(Path(get(p, "train.runs_dir")), method, seed, buffer_size)
-    used = {"data": {"samples_dir": str(get(p, "data.samples_dir"))}, "model": model_cfg.as_dict()}
+    n_parameters = count_parameters(HeatmapPredictor(model_cfg, in_channels))
+    Console().print(f"HeatmapPredictor: {n_parameters:,} parameters, {in_channels} raster channels", highlight=False)
+    used = {
+        "data": {"samples_dir": str(get(p, "data.samples_dir"))},
+        "model": {**model_cfg.as_dict(), "parameters": n_parameters},
+    }
     summary = Run(
         method, seed, buffer_size, stream, cfg, out_dir, lambda: HeatmapPredictor(model_cfg, in_channels), params=used
     ).execute()
