@@ -102,7 +102,7 @@ def test_same_seed_gives_identical_metrics(tmp_path: Path) -> None:
     assert read(tmp_path / "a", "metrics.json")["R_FDE"] != read(tmp_path / "c", "metrics.json")["R_FDE"]
 
 
-@pytest.mark.parametrize("method", ["der", "agem", "gss"])
+@pytest.mark.parametrize("method", ["der", "agem", "gss", "h2c"])
 def test_resume_after_kill_equals_uninterrupted(tmp_path: Path, method: str, monkeypatch: pytest.MonkeyPatch) -> None:
     make_run(tmp_path / "full", method).execute()
 
