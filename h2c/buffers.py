@@ -121,7 +121,7 @@ class SeparationBuffer(MemoryBuffer):
     [capacity]); scores are not refreshed when an item is later compared against (as in the
     paper's Algorithm 1; GSS's optional refresh is not done). The caller computes the scores
     of the new samples with :func:`separation_scores` against the gradients of
-    ``compare`` distinct random memory samples (:meth:`compare_slots`); the buffer only takes
+    ``compare`` distinct random memory samples (:meth:`draw`); the buffer only takes
     the admission decisions, so it works with any loss or gradient (H2C, GSS).
     """
 
@@ -132,9 +132,13 @@ class SeparationBuffer(MemoryBuffer):
         self.compare = compare
         self.scores = torch.zeros(capacity, dtype=torch.float32)
 
-    def compare_slots(self) -> Tensor:
-        """``min(compare, size)`` distinct filled slots, uniformly at random (the B of Algorithm 1)."""
-        return self.random_slots(self.compare)
+    def draw(self, replay_batch: int) -> tuple[Tensor, int, int]:
+        """``max(compare, replay_batch)`` distinct filled slots (fewer while the buffer holds fewer),
+        uniformly at random, with how many of them to replay and to compare against: the first
+        ``min(n, replay_batch)`` are replayed, the first ``min(n, compare)`` are the B of Algorithm 1."""
+        slots = self.random_slots(max(self.compare, replay_batch))
+        n = slots.numel()
+        return slots, min(n, replay_batch), min(n, self.compare)
 
     def add(self, batch: Batch, scores: Tensor) -> Tensor:
         """Offer the batch's samples in order; ``scores`` [N] are their q_j.

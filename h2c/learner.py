@@ -94,9 +94,8 @@ class H2C(Learner):
         """Distinct random M_sp samples: the first ``n_train`` are replayed, the first ``n_compare`` scored against."""
         if self.separation is None:
             return {}, 0, 0
-        slots = self.separation.random_slots(max(self.separation.compare, self.replay_batch))
-        n = slots.numel()
-        return self.separation.get(slots), min(n, self.replay_batch), min(n, self.separation.compare)
+        slots, n_train, n_compare = self.separation.draw(self.replay_batch)
+        return self.separation.get(slots), n_train, n_compare
 
     def _fused_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch

@@ -78,7 +78,7 @@ def test_separation_never_admits_a_gradient_matching_memory() -> None:
     buf = full_buffer([0.1, 0.3, 0.5, 0.7, 0.9, 0.2])
     before = {k: v.clone() for k, v in buf.data.items()}
     for step in range(50):
-        compared = buf.compare_slots()
+        compared = buf.draw(0)[0]  # replay nothing: the B compared slots
         new_grads = mem_grads[compared[torch.arange(4) % len(compared)]] * (1 + step)  # same direction
         q = separation_scores(new_grads, mem_grads[compared])
         assert torch.allclose(q, torch.full((4,), 2.0))
@@ -114,14 +114,14 @@ def test_separation_replacement_probabilities() -> None:
     assert chisquare(counts, outcome_probs(q_j / (qd + q_j)) * trials).pvalue < 1e-6
 
 
-def test_compare_slots_are_distinct_filled_slots() -> None:
+def test_compared_slots_are_distinct_filled_slots() -> None:
     buf = SeparationBuffer(20, torch.Generator().manual_seed(3), compare=8)
     buf.add(stream(0, 5), torch.ones(5))
-    assert sorted(buf.compare_slots().tolist()) == [0, 1, 2, 3, 4]  # fewer than B: all of them
+    assert sorted(buf.draw(0)[0].tolist()) == [0, 1, 2, 3, 4]  # fewer than B: all of them
     buf.add(stream(5, 15), torch.ones(15))
     seen = set()
     for _ in range(50):
-        slots = buf.compare_slots().tolist()
+        slots = buf.draw(0)[0].tolist()
         assert len(slots) == 8 and len(set(slots)) == 8 and all(0 <= s < 20 for s in slots)
         seen.update(slots)
     assert seen == set(range(20))

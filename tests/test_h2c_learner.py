@@ -106,7 +106,7 @@ def test_h2c_loss_is_the_sum_of_its_terms(fused: bool, kw: dict) -> None:
     model = copy.deepcopy(learner.model)
     want = task_loss(model(batch), batch).mean()
     if learner.separation is not None:  # the same draw as observe: M_sp first, then M_cp
-        drawn = learner.separation.random_slots(max(learner.separation.compare, learner.replay_batch))
+        drawn = learner.separation.draw(learner.replay_batch)[0]
         sp = learner.separation.get(drawn)
         sp = select(sp, slice(0, learner.replay_batch))
         want = want + alpha * replay_loss(task_loss)(model(sp), sp).mean()

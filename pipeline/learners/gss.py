@@ -45,9 +45,8 @@ class GSS(Learner):
 
     def observe(self, batch: Batch) -> float:
         n, keys = batch_size(batch), list(batch)
-        slots = self.memory.random_slots(max(self.memory.compare, self.replay_batch))
+        slots, n_train, n_compare = self.memory.draw(self.replay_batch)
         drawn = slots.numel()
-        n_train, n_compare = min(drawn, self.replay_batch), min(drawn, self.memory.compare)
         full = concat(batch, self.memory.get(slots), keys=keys) if drawn else batch
         g = per_sample_grads(self.model, self.loss_fn, full)
         weights = torch.zeros(n + drawn, dtype=g.grads.dtype, device=g.grads.device)
