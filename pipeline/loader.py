@@ -86,7 +86,7 @@ def batch_shapes(shapes: Shapes) -> dict[str, tuple[int, ...]]:
 def _open(path: Path) -> tuple[pq.ParquetFile, Shapes]:
     """Open one file and check its schema version, shapes and columns."""
     if not path.is_file():
-        raise SampleFileError(f"{path}: samples file not found (run the preprocess stage)")
+        raise SampleFileError(f"{path}: sample file not found; run `dvc repro preprocess` to create it")
     try:
         pf = pq.ParquetFile(path)
     except (pa.ArrowInvalid, OSError) as exc:

@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 from torch import Tensor, nn
 
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
@@ -60,6 +60,7 @@ from pipeline.learners import MEMORY_FREE, METHODS, make_learner
 from pipeline.loader import load_samples
 from pipeline.model import resolve_device, task_loss
 from pipeline.params import ParamsError, get
+from pipeline.progress import progress_bar
 from pipeline.tasks import GROUPS, TASKS, Task
 
 #: Sample-id stride per task (train row r of task i: ``i * ID_STRIDE + r``).
@@ -143,10 +144,7 @@ def load_stream(samples_dir: Path, n_tasks: int) -> list[TaskData]:
     for task in TASKS[:n_tasks]:
         splits = {}
         for split in ("train", "val"):
-            path = Path(samples_dir) / split / f"{task.scenario}.parquet"
-            if not path.is_file():
-                raise InputError(f"{path}: sample file not found; run `dvc repro preprocess` to create it")
-            splits[split] = load_samples(path).tensors
+            splits[split] = load_samples(Path(samples_dir) / split / f"{task.scenario}.parquet").tensors
         stream.append(
             TaskData(task, with_sample_ids(splits["train"], task.index), with_sample_ids(splits["val"], task.index, TEST_OFFSET))
         )
@@ -356,8 +354,7 @@ class Run:
         start = self._resume(learner)
         env = environment(self.device)
         summary = self._write_outputs(start, env)
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, disable=not self.show_progress) as progress:
+        with progress_bar(disable=not self.show_progress) as progress:
             for k in range(start, len(self.units)):
                 unit = self.units[k]
                 t0 = time.perf_counter()

@@ -82,7 +82,7 @@ def test_multiple_files_and_batches(tmp_path: Path) -> None:
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    with pytest.raises(SampleFileError, match=r"X\.parquet: samples file not found"):
+    with pytest.raises(SampleFileError, match=r"X\.parquet: sample file not found; run `dvc repro preprocess`"):
         load_samples(tmp_path / "X.parquet")
 
 

@@ -13,12 +13,12 @@ from typing import Any, Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from pipeline.errors import clean_errors
 from pipeline.interaction import read_tracks
 from pipeline.maps import load_scenario_map
 from pipeline.params import get, load_params
+from pipeline.progress import progress_bar
 from pipeline.raster import N_CHANNELS, crop_patches, rasterise_map
 from pipeline.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
 from pipeline.tasks import task_by_scenario
@@ -37,8 +37,7 @@ def preprocess_scenario(
     for split in splits:
         tracks = read_tracks(raw_root / split / f"{scenario}_{split}.csv", split=split)
         n_cases = tracks["case_id"].n_unique()
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=True) as progress:
+        with progress_bar(console=console, transient=True) as progress:
             bar = progress.add_task(f"{scenario} {split}: cases", total=n_cases)
             summary = write_samples(
                 tracks, samples_dir / split / f"{scenario}.parquet", scenario=scenario, split=split,

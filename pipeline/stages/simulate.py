@@ -13,12 +13,12 @@ from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from pipeline.errors import clean_errors
+from pipeline.interaction import write_tracks
 from pipeline.maps import load_scenario_map
 from pipeline.params import ParamsError, get, load_params
-from pipeline.interaction import write_tracks
+from pipeline.progress import progress_bar
 from pipeline.simulate import SimConfig, simulate_scenario
 from pipeline.tasks import SCENARIOS, task_by_scenario
 
@@ -50,8 +50,7 @@ def main(
             ) from None
         lmap = load_scenario_map(maps_dir, sc)
         start = time.perf_counter()
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=True) as progress:
+        with progress_bar(console=console, transient=True) as progress:
             bars = {
                 "train": progress.add_task(f"{sc} train: samples", total=n_train),
                 "val": progress.add_task(f"{sc} val: cases", total=n_val),
