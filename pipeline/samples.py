@@ -248,6 +248,19 @@ class _Dense:
     psi: np.ndarray  # [n, K, 40] float64, world rad (pedestrians: velocity direction)
     size: np.ndarray  # [n, K, 40, 2] float32, length/width m (pedestrians 0)
 
+    @property
+    def complete(self) -> np.ndarray:
+        """[n, K] bool: cars present in all 40 frames (the possible targets)."""
+        return self.is_car & self.present.all(axis=-1)
+
+
+def _new_case(case: np.ndarray) -> np.ndarray:
+    """Per row of case-sorted ``case`` ids: True where a case starts."""
+    new = np.empty(len(case), dtype=bool)
+    new[:1] = True
+    new[1:] = case[1:] != case[:-1]
+    return new
+
 
 def _sorted_tracks(tracks: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray, np.ndarray]:
     """The columns used, rows sorted by case, (cars first, track number), frame; plus each case's
@@ -260,9 +273,7 @@ def _sorted_tracks(tracks: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray, np.n
         "x", "y", "vx", "vy", "psi_rad", "length", "width",
     ).sort("case_id", "is_car", "track_num", "frame", descending=[False, True, False, False])
     case = df["case_id"].to_numpy()
-    new_case = np.empty(len(case), dtype=bool)
-    new_case[:1] = True
-    new_case[1:] = case[1:] != case[:-1]
+    new_case = _new_case(case)
     track_key = df.select(pl.struct("case_id", "is_car", "track_num").rle_id()).to_series().to_numpy()
     case_start = np.flatnonzero(new_case)
     case_of_row = np.cumsum(new_case) - 1
@@ -273,9 +284,7 @@ def _sorted_tracks(tracks: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray, np.n
 def _dense_chunk(rows: pl.DataFrame, track_in_case: np.ndarray, min_tracks: int) -> _Dense:
     """Sorted rows of whole cases (:func:`_sorted_tracks`) as dense arrays."""
     case = rows["case_id"].to_numpy()
-    new_case = np.empty(len(case), dtype=bool)
-    new_case[:1] = True
-    new_case[1:] = case[1:] != case[:-1]
+    new_case = _new_case(case)
     ci = np.cumsum(new_case) - 1
     n, k = int(ci[-1]) + 1, max(int(track_in_case.max()) + 1, min_tracks)
     fi = rows["frame"].to_numpy()
@@ -306,7 +315,7 @@ def _dense_chunk(rows: pl.DataFrame, track_in_case: np.ndarray, min_tracks: int)
 
 def _choose_targets(d: _Dense, split: str, cfg: PreprocessConfig) -> np.ndarray:
     """Boolean [n, K]: which tracks of each case are targets (see the module docstring)."""
-    complete = d.is_car & d.present.all(axis=-1)
+    complete = d.complete
     n, k = complete.shape
     chosen = np.zeros_like(complete)
     rows = np.arange(n)[:, None]
@@ -381,7 +390,7 @@ def _build(d: _Dense, chosen: np.ndarray, cfg: PreprocessConfig) -> dict[str, np
 
 def _count(summary: SampleSummary, d: _Dense, chosen: np.ndarray) -> None:
     exists = d.present.any(axis=-1)
-    complete = d.is_car & d.present.all(axis=-1)
+    complete = d.complete
     cars = d.is_car & exists
     summary.cases += len(d.case_id)
     summary.tracks += int(exists.sum())
