@@ -6,10 +6,10 @@ stages:
     do:
       cmd: python -m pipeline.stages.simulate --scenario ${item}
       deps:
-        - pipeline/simulate.py
-        - pipeline/routes.py
-        - pipeline/maps.py
-        - pipeline/interaction.py
+        - pipeline/sim/simulate.py
+        - pipeline/sim/routes.py
+        - pipeline/data/maps.py
+        - pipeline/data/interaction.py
         - pipeline/stages/simulate.py
         - ${data.maps_dir}/${item}.osm
       params:
@@ -24,11 +24,11 @@ stages:
     do:
       cmd: python -m pipeline.stages.preprocess --scenario ${item}
       deps:
-        - pipeline/interaction.py
-        - pipeline/samples.py
-        - pipeline/raster.py
-        - pipeline/frames.py
-        - pipeline/maps.py
+        - pipeline/data/interaction.py
+        - pipeline/data/samples.py
+        - pipeline/data/raster.py
+        - pipeline/data/frames.py
+        - pipeline/data/maps.py
         - pipeline/stages/preprocess.py
         - ${data.raw_root}/train/${item}_train.csv
         - ${data.raw_root}/val/${item}_val.csv

@@ -21,7 +21,7 @@ simulate:
   out_dir: data/raw/simulated   # where the simulator writes; never the licensed data's root
   seed: 0
   profile: default          # default (small, fast) | paper (Table I's training-sample counts)
-  # Simulator knobs (pipeline.simulate.SimConfig; omitted ones keep their defaults there).
+  # Simulator knobs (pipeline.sim.simulate.SimConfig; omitted ones keep their defaults there).
   arrival_rate: 0.12        # Poisson arrivals per entry lanelet (1/s)
   warmup_s: 40.0            # simulated time before the first case (s)
   max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
@@ -41,7 +41,7 @@ preprocess:
   max_agents: 12            # agent slots per sample: the target, then its 11 nearest neighbours at t_c
   max_targets_per_case: 8   # train split; val split: one target per case, the complete car nearest the agents' centroid at t_c
   seed: 0                   # deterministic choice of train targets when a case has more than max_targets_per_case
-                            # (smallest splitmix64 hash of (seed, case_id, track_id); see pipeline/samples.py)
+                            # (smallest splitmix64 hash of (seed, case_id, track_id); see pipeline/data/samples.py)
 
 train:
   # The paper's protocol (Sec. V): Adam, one pass per task, batch 8, alpha = beta = 1.
@@ -61,8 +61,8 @@ train:
   threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
 
 model:
-  # Heatmap predictor (pipeline/model.py); read by ModelConfig.from_params. Loss/decoding constants of the
-  # paper (focal alpha 2, beta 4, sigma 0.6 m, 6 endpoints, 7x7 NMS) are constants in pipeline/model.py.
+  # Heatmap predictor (pipeline/train/model.py); read by ModelConfig.from_params. Loss/decoding constants of the
+  # paper (focal alpha 2, beta 4, sigma 0.6 m, 6 endpoints, 7x7 NMS) are constants in pipeline/train/model.py.
   channels: 8        # conv width at the raster resolution, doubled at each coarser level
   depth: 3           # stride-2 levels of the U-Net
   agent_hidden: 64   # agent encoder / context width

@@ -33,7 +33,7 @@ from h2c.grads import per_sample_grads
 from h2c.learner import H2C
 from h2c.loss import LOGITS_INIT, REPLAY_WEIGHT, mixed_loss
 from h2c.interface import Batch, concat
-from pipeline.model import HeatmapPredictor, ModelConfig, count_parameters, task_loss
+from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters, task_loss
 
 C, H, W, A, T, F = 7, 87, 46, 12, 10, 9
 

@@ -32,10 +32,10 @@ from rich.table import Table
 from h2c.buffers import separation_scores
 from h2c.grads import per_sample_grads
 from h2c.interface import Batch, Learner, concat
-from pipeline.learners import make_learner
-from pipeline.model import HeatmapPredictor, ModelConfig, resolve_device, task_loss
+from pipeline.train.learners import make_learner
+from pipeline.train.model import HeatmapPredictor, ModelConfig, resolve_device, task_loss
 from pipeline.params import get, load_params
-from pipeline.raster import patch_shape
+from pipeline.data.raster import patch_shape
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_METHODS = "vanilla,er,der,derpp,agem,gss,h2c"

@@ -37,9 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _simulate(raw: Path, maps_dir: Path, scenario: str, short: str, section: dict, profile: dict, queue: mp.Queue) -> None:
-    from pipeline.interaction import write_tracks
-    from pipeline.maps import load_scenario_map
-    from pipeline.simulate import SimConfig, simulate_scenario
+    from pipeline.data.interaction import write_tracks
+    from pipeline.data.maps import load_scenario_map
+    from pipeline.sim.simulate import SimConfig, simulate_scenario
 
     out = simulate_scenario(load_scenario_map(maps_dir, scenario), scenario, profile["train_samples"][short],
                             profile["val_cases"][short], int(section["seed"]), SimConfig.from_params(section))
@@ -71,7 +71,7 @@ def _tile(src: Path, dst: Path, scenario: str, copies: int) -> None:
     """Repeat each split's cases ``copies`` times with renumbered case ids (scale test)."""
     import polars as pl
 
-    from pipeline.interaction import read_tracks, write_tracks
+    from pipeline.data.interaction import read_tracks, write_tracks
 
     for split in ("train", "val"):
         df = read_tracks(src / split / f"{scenario}_{split}.csv", split=split)

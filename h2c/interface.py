@@ -1,7 +1,7 @@
 """The one learner interface shared by every method.
 
 A *batch* is a ``dict[str, Tensor]`` whose tensors share the leading sample dimension
-(keys and shapes: ``pipeline.loader.BATCH_KEYS``). A learner owns the model and its
+(keys and shapes: ``pipeline.data.loader.BATCH_KEYS``). A learner owns the model and its
 optimiser and is fed the stream one batch at a time through :meth:`Learner.observe`.
 The task id never reaches a task-free learner: only task-based methods (A-GEM) override
 :meth:`Learner.end_task`, which the run calls at a task boundary with that task's data.

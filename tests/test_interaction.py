@@ -9,7 +9,7 @@ import polars as pl
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.interaction import COLUMNS, InteractionFormatError, read_tracks, split_of, write_tracks
+from pipeline.data.interaction import COLUMNS, InteractionFormatError, read_tracks, split_of, write_tracks
 
 
 def track(case: int, tid: str, *, frames: range = range(1, 41), x0: float = 0.0, y0: float = 0.0,

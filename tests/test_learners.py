@@ -11,9 +11,9 @@ from torch import Tensor, nn
 from h2c.grads import flat_grad
 from h2c.interface import Batch, concat
 from h2c.loss import LOGITS_INIT
-from pipeline.learners import METHODS, make_learner
-from pipeline.learners.agem import AGEM, project
-from pipeline.learners.der import DER
+from pipeline.train.learners import METHODS, make_learner
+from pipeline.train.learners.agem import AGEM, project
+from pipeline.train.learners.der import DER
 
 N_IN, OUT = 6, (3, 4)
 

@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from pipeline.loader import BATCH_KEYS, SampleFileError, batch_shapes, iterate_batches, load_samples
-from pipeline.samples import META_SCHEMA_VERSION, PreprocessConfig, write_samples
+from pipeline.data.loader import BATCH_KEYS, SampleFileError, batch_shapes, iterate_batches, load_samples
+from pipeline.data.samples import META_SCHEMA_VERSION, PreprocessConfig, write_samples
 
 PRE = {"raster_resolution": 2.0, "max_agents": 3, "max_targets_per_case": 8, "seed": 0}
 C = 2

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.frames import heading_to_local, local_to_world, world_to_local
-from pipeline.maps import MapError, load_map, load_scenario_map
+from pipeline.data.frames import heading_to_local, local_to_world, world_to_local
+from pipeline.data.maps import MapError, load_map, load_scenario_map
 from pipeline.tasks import SCENARIOS
 
 MAPS = Path(__file__).resolve().parents[1] / "data" / "maps"

@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.metrics import (
+from pipeline.train.metrics import (
     avg,
     box_half_length,
     bwt,
@@ -20,7 +20,7 @@ from pipeline.metrics import (
     miss_2m,
     miss_box,
 )
-from pipeline.model import HeatmapPredictor, ModelConfig
+from pipeline.train.model import HeatmapPredictor, ModelConfig
 
 
 def test_fde_is_min_over_endpoints() -> None:

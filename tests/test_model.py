@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.func import functional_call, grad, vmap
 
-from pipeline.model import (
+from pipeline.train.model import (
     HEATMAP_H,
     HEATMAP_W,
     HeatmapPredictor,

@@ -13,9 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from pipeline.loader import load_samples
+from pipeline.data.loader import load_samples
 from pipeline.params import params_hash
-from pipeline.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
+from pipeline.data.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ["DR_USA_Intersection_MA", "DR_CHN_Merging_ZS2"]

@@ -1,4 +1,4 @@
-"""Tests of the map rasteriser (pipeline/raster.py) on synthetic lanelet2 maps and on MA."""
+"""Tests of the map rasteriser (pipeline/data/raster.py) on synthetic lanelet2 maps and on MA."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lanelet2.core import AttributeMap, Lanelet, LaneletMap, LineString3d, Point3d, getId
 
-from pipeline.frames import local_to_world
-from pipeline.maps import load_map
-from pipeline.raster import (
+from pipeline.data.frames import local_to_world
+from pipeline.data.maps import load_map
+from pipeline.data.raster import (
     BOUNDARY_DASHED,
     BOUNDARY_SOLID,
     CHANNEL_NAMES,
@@ -168,7 +168,7 @@ def test_bad_inputs_raise(north_lane: WorldRaster) -> None:
 @settings(max_examples=15, deadline=None)
 @given(u=st.floats(0.0, 1.0), v=st.floats(0.0, 1.0), psi=st.floats(-np.pi, np.pi))
 def test_crop_matches_pointwise_reference(ma_world: WorldRaster, u: float, v: float, psi: float) -> None:
-    """Vectorised crop == per-pixel lookup through pipeline.frames.local_to_world (frame contract)."""
+    """Vectorised crop == per-pixel lookup through pipeline.data.frames.local_to_world (frame contract)."""
     rows, cols = ma_world.shape
     origin = np.array([ma_world.x0 + u * cols * ma_world.world_resolution,
                        ma_world.y0 + v * rows * ma_world.world_resolution])

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.maps import load_scenario_map
-from pipeline.routes import DS, build_network, speed_cap
+from pipeline.data.maps import load_scenario_map
+from pipeline.sim.routes import DS, build_network, speed_cap
 from pipeline.tasks import TASKS
 
 MAPS = "data/maps"

@@ -15,9 +15,9 @@ import yaml
 from typer.testing import CliRunner
 
 from h2c.interface import Batch, Learner
-from pipeline.loader import BATCH_KEYS
-from pipeline.model import HeatmapPredictor, ModelConfig
-from pipeline.run import (
+from pipeline.data.loader import BATCH_KEYS
+from pipeline.train.model import HeatmapPredictor, ModelConfig
+from pipeline.train.run import (
     ID_STRIDE,
     TEST_OFFSET,
     Run,
@@ -29,7 +29,7 @@ from pipeline.run import (
     task_of,
     with_sample_ids,
 )
-from pipeline.samples import META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, Shapes, arrow_schema
+from pipeline.data.samples import META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, Shapes, arrow_schema
 from pipeline.stages import train as train_stage
 from pipeline.tasks import TASKS
 
@@ -214,7 +214,7 @@ def test_group_summaries_of_completed_groups(tmp_path: Path, method: str) -> Non
 
 
 def write_parquet(path: Path, split: Batch, scenario: str, name: str) -> None:
-    """A samples file of the contract's schema (pipeline.samples.arrow_schema) holding ``split``."""
+    """A samples file of the contract's schema (pipeline.data.samples.arrow_schema) holding ``split``."""
     shapes = Shapes(A=A, T=10, F=9, C=C, H=H, W=W)
     schema = arrow_schema(shapes)
     n = split["raster"].shape[0]

@@ -14,10 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from pipeline.interaction import write_tracks
-from pipeline.loader import load_samples
+from pipeline.data.interaction import write_tracks
+from pipeline.data.loader import load_samples
 from pipeline.params import ParamsError, params_hash
-from pipeline.samples import (
+from pipeline.data.samples import (
     FEATURES,
     SCHEMA_VERSION,
     PreprocessConfig,
@@ -27,7 +27,7 @@ from pipeline.samples import (
     target_priority,
     write_samples,
 )
-from pipeline.raster import N_CHANNELS
+from pipeline.data.raster import N_CHANNELS
 from pipeline.stages import preprocess
 
 PRE = {"raster_resolution": 2.0, "max_agents": 4, "max_targets_per_case": 8, "seed": 0}

@@ -9,11 +9,11 @@ import polars as pl
 import pytest
 from matplotlib.path import Path as MplPath
 
-from pipeline.interaction import read_tracks
-from pipeline.maps import load_scenario_map
-from pipeline.routes import vehicle_rules
-from pipeline.interaction import COLUMNS, N_FRAMES, write_tracks
-from pipeline.simulate import MAX_TARGETS_PER_CASE, SimConfig, simulate_scenario
+from pipeline.data.interaction import read_tracks
+from pipeline.data.maps import load_scenario_map
+from pipeline.sim.routes import vehicle_rules
+from pipeline.data.interaction import COLUMNS, N_FRAMES, write_tracks
+from pipeline.sim.simulate import MAX_TARGETS_PER_CASE, SimConfig, simulate_scenario
 
 MAPS = "data/maps"
 CFG = replace(SimConfig(), warmup_s=20.0)

@@ -2,7 +2,7 @@
 
 Reads params ``data.raw_root``, ``data.maps_dir``, ``data.samples_dir`` and the ``preprocess``
 section. Input ``<raw_root>/<split>/<SCENARIO>_<split>.csv`` and ``<maps_dir>/<SCENARIO>.osm``;
-output ``<samples_dir>/<split>/<SCENARIO>.parquet`` (see :mod:`pipeline.samples`), written
+output ``<samples_dir>/<split>/<SCENARIO>.parquet`` (see :mod:`pipeline.data.samples`), written
 atomically. The map is rasterised once for both splits. Prints what was skipped on purpose.
 """
 from __future__ import annotations
@@ -15,12 +15,12 @@ import typer
 from rich.console import Console
 
 from pipeline.errors import clean_errors
-from pipeline.interaction import read_tracks
-from pipeline.maps import load_scenario_map
+from pipeline.data.interaction import read_tracks
+from pipeline.data.maps import load_scenario_map
 from pipeline.params import get, load_params
 from pipeline.progress import progress_bar
-from pipeline.raster import N_CHANNELS, crop_patches, rasterise_map
-from pipeline.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
+from pipeline.data.raster import N_CHANNELS, crop_patches, rasterise_map
+from pipeline.data.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
 from pipeline.tasks import task_by_scenario
 
 

@@ -1,8 +1,8 @@
-"""Stage ``simulate``: write the default INTERACTION-format tracks with :mod:`pipeline.simulate`.
+"""Stage ``simulate``: write the default INTERACTION-format tracks with :mod:`pipeline.sim.simulate`.
 
 Reads params ``data.maps_dir`` and the ``simulate`` section (``out_dir``, ``seed``, ``profile``,
 ``profiles.<profile>.train_samples|val_cases`` keyed by task short name, and the simulator knobs
-of :class:`pipeline.simulate.SimConfig`). Writes ``<out_dir>/train/<SCENARIO>_train.csv`` and
+of :class:`pipeline.sim.simulate.SimConfig`). Writes ``<out_dir>/train/<SCENARIO>_train.csv`` and
 ``<out_dir>/val/<SCENARIO>_val.csv`` atomically, for one scenario or (default) all eight.
 """
 from __future__ import annotations
@@ -15,11 +15,11 @@ import typer
 from rich.console import Console
 
 from pipeline.errors import clean_errors
-from pipeline.interaction import write_tracks
-from pipeline.maps import load_scenario_map
+from pipeline.data.interaction import write_tracks
+from pipeline.data.maps import load_scenario_map
 from pipeline.params import ParamsError, get, load_params
 from pipeline.progress import progress_bar
-from pipeline.simulate import SimConfig, simulate_scenario
+from pipeline.sim.simulate import SimConfig, simulate_scenario
 from pipeline.tasks import SCENARIOS, task_by_scenario
 
 

@@ -1,7 +1,7 @@
 """Stage ``train``: one run of (method, seed, buffer size) over the task stream T1..T8.
 
 Reads params ``data.samples_dir``, ``model`` and ``train``; writes the run directory described
-in :mod:`pipeline.run` (default ``<train.runs_dir>/<method>/bs<buffer>/seed<seed>/``). Re-running
+in :mod:`pipeline.train.run` (default ``<train.runs_dir>/<method>/bs<buffer>/seed<seed>/``). Re-running
 the same command on a killed run resumes from its last checkpoint.
 """
 from __future__ import annotations
@@ -14,9 +14,9 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import clean_errors
-from pipeline.model import HeatmapPredictor, ModelConfig, count_parameters
+from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
 from pipeline.params import get, load_params
-from pipeline.run import Run, TrainConfig, check_method, default_run_dir, load_stream
+from pipeline.train.run import Run, TrainConfig, check_method, default_run_dir, load_stream
 from pipeline.tasks import TASKS
 
 

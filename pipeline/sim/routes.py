@@ -15,7 +15,7 @@ Everything here is derived from the map with lanelet2 (German vehicle traffic ru
 * **stop lines** are the ref lines of ``all_way_stop`` regulatory elements (MA, EP0),
   located on each route where the line crosses the route's driving line.
 
-Frames and units: the map frame of :func:`pipeline.maps.load_map` (x east, y north, metres);
+Frames and units: the map frame of :func:`pipeline.data.maps.load_map` (x east, y north, metres);
 arc length ``s`` in metres along a route's driving line; headings in radians, counter-clockwise
 from +x; speeds in m/s; curvature in 1/m.
 """

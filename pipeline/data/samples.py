@@ -14,7 +14,7 @@ order of rows or on how cases are chunked):
 - val: one target per case, the complete-track car closest (Euclidean, at t_c) to the centroid
   of all agents present at t_c; ties go to the lowest track id.
 
-Frame: everything is in the target frame at t_c (``pipeline.frames``): origin at the target's
+Frame: everything is in the target frame at t_c (``pipeline.data.frames``): origin at the target's
 position at frame 10, +y along its yaw ``psi_rad`` at frame 10, +x lateral to the right; local
 headings are math angles in (x, y) (the target at t_c points along +pi/2).
 
@@ -34,7 +34,7 @@ Per-sample scalars: ``speed_now``/``speed_final`` = |(vx, vy)| of the target at 
 (rad; ``heading_now`` is pi/2 by construction). ``origin_x``, ``origin_y``, ``origin_psi``: the
 target's world pose at t_c (m, rad) to map local results back with ``frames.local_to_world``.
 
-Map: ``raster`` [C, H, W] uint8 from a patch function (``pipeline.raster.crop_patches`` bound to
+Map: ``raster`` [C, H, W] uint8 from a patch function (``pipeline.data.raster.crop_patches`` bound to
 the scenario's world raster), called once per chunk of cases on all of its samples.
 
 Storage (:func:`arrow_schema`): the list-valued columns are ``fixed_size_list`` flattened
@@ -63,8 +63,8 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.frames import heading_to_local, vector_to_local, world_to_local
-from pipeline.interaction import CAR, N_FRAMES
+from pipeline.data.frames import heading_to_local, vector_to_local, world_to_local
+from pipeline.data.interaction import CAR, N_FRAMES
 from pipeline.io import atomic_path
 from pipeline.params import ParamsError, params_hash
 
@@ -435,7 +435,7 @@ def write_samples(
     chunk_cases: int = DEFAULT_CHUNK_CASES,
     on_cases: Callable[[int], None] | None = None,
 ) -> SampleSummary:
-    """Build all samples of one validated track file (:func:`pipeline.interaction.read_tracks`) and
+    """Build all samples of one validated track file (:func:`pipeline.data.interaction.read_tracks`) and
     write them to ``out_path`` (Parquet, zstd, one row group per chunk of ``chunk_cases`` cases),
     atomically. ``preprocess`` is the params section (hashed into the file metadata with the
     scenario); ``patches`` crops the map raster (uint8 [N, n_channels, H, W]); ``on_cases(k)`` is

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from h2c.interface import Batch
-from pipeline.model import N_ENDPOINTS, decode_endpoints
+from pipeline.train.model import N_ENDPOINTS, decode_endpoints
 from pipeline.tasks import GROUPS, TASKS
 
 #: Lateral half-width of the INTERACTION miss box (m).

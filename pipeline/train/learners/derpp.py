@@ -6,7 +6,7 @@ from torch import Tensor, nn
 
 from h2c.interface import Batch, LossFn
 from h2c.loss import LOGITS_INIT, distillation_error
-from pipeline.learners.der import DER
+from pipeline.train.learners.der import DER
 
 
 class DERPP(DER):

@@ -1,12 +1,12 @@
 """Loading samples files (``data/samples/<split>/<SCENARIO>.parquet``) into CPU tensors.
 
 Batch keys (:data:`BATCH_KEYS`, per-sample shapes in :func:`batch_shapes`), all in the target
-frame at t_c (see ``pipeline.samples``):
+frame at t_c (see ``pipeline.data.samples``):
 
 =============  =======  =============  ==============================================
 key            dtype    shape          meaning
 =============  =======  =============  ==============================================
-raster         uint8    [N, C, H, W]   map patch (``pipeline.raster`` channel table)
+raster         uint8    [N, C, H, W]   map patch (``pipeline.data.raster`` channel table)
 agents         float32  [N, A, T, F]   histories, frames 1..10, target in slot 0
 agents_valid   bool     [N, A, T]      slot/frame holds an observed agent
 target         float32  [N, 2]         local x, y (m) at frame 40 (= future[:, -1])
@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 import torch
 
 from pipeline.errors import InputError
-from pipeline.samples import (
+from pipeline.data.samples import (
     META_SCHEMA_VERSION,
     META_SHAPES,
     SCHEMA_VERSION,

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from h2c.interface import Batch, concat
-from pipeline.learners._replay import ReservoirLearner
+from pipeline.train.learners._replay import ReservoirLearner
 
 
 class ER(ReservoirLearner):

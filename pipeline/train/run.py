@@ -27,7 +27,7 @@ training sets and is evaluated on their N test sets; only row N of the matrices 
 Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files atomic:
 
 * ``metrics.json`` (at the start and after each task): the R matrices (``null`` where not evaluated) and the per-group summaries
-  of :func:`pipeline.metrics.group_summary` for the groups completed so far;
+  of :func:`pipeline.train.metrics.group_summary` for the groups completed so far;
 * ``buffer.json``: after each task, how many memory slots hold samples of each task;
 * ``run.json``: the params used, the environment, wall time per task;
 * ``checkpoint.pt``: model, optimiser, learner buffers and generator, torch RNG states, R so
@@ -53,12 +53,12 @@ from rich.progress import Progress
 from torch import Tensor, nn
 
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
-from pipeline import metrics
+from pipeline.train import metrics
 from pipeline.errors import InputError
 from pipeline.io import atomic_path, write_json
-from pipeline.learners import MEMORY_FREE, METHODS, make_learner
-from pipeline.loader import load_samples
-from pipeline.model import resolve_device, task_loss
+from pipeline.train.learners import MEMORY_FREE, METHODS, make_learner
+from pipeline.data.loader import load_samples
+from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, get
 from pipeline.progress import progress_bar
 from pipeline.tasks import GROUPS, TASKS, Task
@@ -68,9 +68,9 @@ ID_STRIDE = 10_000_000
 #: Offset of the test rows inside a task's id range.
 TEST_OFFSET = ID_STRIDE // 2
 JOINT = "joint"
-#: Every method a run accepts: the learners of :func:`pipeline.learners.make_learner` plus Joint.
+#: Every method a run accepts: the learners of :func:`pipeline.train.learners.make_learner` plus Joint.
 RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
-#: Matrix name in metrics.json -> metric key of :func:`pipeline.metrics.evaluate`.
+#: Matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`.
 MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
 CHECKPOINT = "checkpoint.pt"
 

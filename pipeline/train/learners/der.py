@@ -6,7 +6,7 @@ from torch import Tensor, nn
 
 from h2c.interface import Batch, LossFn, batch_size, concat
 from h2c.loss import LOGITS_INIT, distillation_error
-from pipeline.learners._replay import ReservoirLearner
+from pipeline.train.learners._replay import ReservoirLearner
 
 
 class DER(ReservoirLearner):

@@ -41,7 +41,7 @@ For speed the world field is quantised (``WorldRaster.dir_code``: N_ANGLE_BINS =
 N_MAG_LEVELS = 15 magnitude levels) and so is the target heading (1024 bins); cropping is then
 integer arithmetic plus a lookup table (angle error <= 0.36 degrees, below the uint8 step).
 
-Frames (see ``pipeline.frames``): world x east, y north, metres, headings counter-clockwise from
+Frames (see ``pipeline.data.frames``): world x east, y north, metres, headings counter-clockwise from
 +x. A patch is [C, H, W] with H = round(87 / res) rows along the target's longitudinal axis y and
 W = round(46 / res) columns along its lateral axis x (+x to the right of the heading); row i has
 centre y = -12 + (i + 0.5) * res (row 0 is behind the target), column j centre x = -23 + (j + 0.5) * res.

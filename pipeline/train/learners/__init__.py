@@ -6,18 +6,18 @@ share the memory buffers of :mod:`h2c.buffers`. :func:`make_learner` is the one 
 =========== ==============================================================================
 method      learner
 =========== ==============================================================================
-vanilla     :class:`~pipeline.learners.vanilla.Vanilla` (fine-tuning; also Joint's learner)
-er          :class:`~pipeline.learners.er.ER` (reservoir replay of the task loss)
-der         :class:`~pipeline.learners.der.DER` (replay of logits stored at insertion)
-derpp       :class:`~pipeline.learners.derpp.DERPP` (DER + task loss on a second replay draw)
-gss         :class:`~pipeline.learners.gss.GSS` (separation-buffer selection, mixed replay)
-agem        :class:`~pipeline.learners.agem.AGEM` (task-based gradient projection)
+vanilla     :class:`~pipeline.train.learners.vanilla.Vanilla` (fine-tuning; also Joint's learner)
+er          :class:`~pipeline.train.learners.er.ER` (reservoir replay of the task loss)
+der         :class:`~pipeline.train.learners.der.DER` (replay of logits stored at insertion)
+derpp       :class:`~pipeline.train.learners.derpp.DERPP` (DER + task loss on a second replay draw)
+gss         :class:`~pipeline.train.learners.gss.GSS` (separation-buffer selection, mixed replay)
+agem        :class:`~pipeline.train.learners.agem.AGEM` (task-based gradient projection)
 h2c         :class:`h2c.learner.H2C` (separation + completion buffers)
 h2c_sp_only H2C with the separation buffer only (it gets the whole memory)
 h2c_cp_only H2C with the completion buffer only (it gets the whole memory)
 =========== ==============================================================================
 
-Joint is not a learner but a run mode of :mod:`pipeline.run` (Vanilla on the union of tasks).
+Joint is not a learner but a run mode of :mod:`pipeline.train.run` (Vanilla on the union of tasks).
 """
 from __future__ import annotations
 
@@ -26,12 +26,12 @@ from torch import nn
 
 from h2c.interface import Learner, LossFn
 from h2c.learner import H2C
-from pipeline.learners.agem import AGEM
-from pipeline.learners.der import DER
-from pipeline.learners.derpp import DERPP
-from pipeline.learners.er import ER
-from pipeline.learners.gss import GSS
-from pipeline.learners.vanilla import Vanilla
+from pipeline.train.learners.agem import AGEM
+from pipeline.train.learners.der import DER
+from pipeline.train.learners.derpp import DERPP
+from pipeline.train.learners.er import ER
+from pipeline.train.learners.gss import GSS
+from pipeline.train.learners.vanilla import Vanilla
 
 #: Every method name :func:`make_learner` accepts.
 METHODS: tuple[str, ...] = ("vanilla", "er", "der", "derpp", "gss", "agem", "h2c", "h2c_sp_only", "h2c_cp_only")

@@ -183,7 +183,7 @@ class AgentEncoder(nn.Module):
 class HeatmapPredictor(nn.Module):
     """Raster + agent histories -> endpoint logits ``[N, 174, 92]`` (see the module docstring).
 
-    ``in_channels`` is the raster's channel count C (``pipeline.raster.N_CHANNELS``); ``history`` (T) and
+    ``in_channels`` is the raster's channel count C (``pipeline.data.raster.N_CHANNELS``); ``history`` (T) and
     ``n_agent_features`` (F) are the agent tensor's last two dimensions. Any raster resolution works: at
     1 m the sub-pixel read-out is exactly 174 x 92; otherwise it is bilinearly resized to that grid.
     """

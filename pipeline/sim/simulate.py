@@ -6,7 +6,7 @@ real driving behaviour.
 
 Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 
-* **Routes** (:mod:`pipeline.routes`): lanelet2 ``RoutingGraph`` (German vehicle rules); entries
+* **Routes** (:mod:`pipeline.sim.routes`): lanelet2 ``RoutingGraph`` (German vehicle rules); entries
   are lanelets without predecessor, exits without successor, one shortest path per connected
   pair; lane changes are smooth blends between centrelines. On the shared ZS map, ZS0 keeps the
   westbound routes (northern carriageway) and ZS2 the eastbound ones (southern carriageway).
@@ -33,7 +33,7 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   every vehicle at least 0.3 m behind a leader on the shared lanelets or at the merge point.
 * **Speed caps**: the speed limit of the lanelet (``speed_limit`` regulatory elements) and the
   curvature (lateral acceleration at most ``max_lateral_accel`` using the peak curvature over
-  about 1 m, :func:`pipeline.routes.peak_curvature`), as a braking-feasible envelope so vehicles
+  about 1 m, :func:`pipeline.sim.routes.peak_curvature`), as a braking-feasible envelope so vehicles
   slow down before curves; speeds never exceed the limit. Finite differences of ``vx, vy``
   stay below 9 m/s^2 (checked by the tests for >= 99.9 % of steps).
 * **All-way stops** (MA, EP0): every vehicle stops with its front at the stop line, waits
@@ -76,8 +76,8 @@ import numpy as np
 import polars as pl
 from scipy.spatial import cKDTree
 
-from pipeline.interaction import N_FRAMES
-from pipeline.routes import DS, RoadNetwork, Route, build_network, speed_cap
+from pipeline.data.interaction import N_FRAMES
+from pipeline.sim.routes import DS, RoadNetwork, Route, build_network, speed_cap
 
 DT = 0.1  #: simulation step (s), the INTERACTION frame interval
 MAX_TARGETS_PER_CASE = 8  #: training samples counted per case at most

@@ -1,0 +1,1 @@
+"""Training: the heatmap predictor, metrics, the continual learners and the run engine."""
