@@ -44,21 +44,39 @@ preprocess:
                             # (smallest splitmix64 hash of (seed, case_id, track_id); see pipeline/data/samples.py)
 
 train:
-  # The paper's protocol (Sec. V): Adam, one pass per task, batch 8, alpha = beta = 1.
-  methods: [vanilla, agem, der, gss, h2c, joint]   # the sweep; also accepted: er, derpp, h2c_sp_only, h2c_cp_only
-  seeds: [0, 1, 2]          # the paper reports mean/std over 10 runs
-  buffer_sizes: [500, 1000, 2000, 4000]   # total memory of a method (H2C: |M_sp| = |M_cp| = half)
+  # The paper's protocol (Sec. V), shared by every method: Adam, one pass per task, batch 8.
   runs_dir: runs            # run directories: <runs_dir>/<method>/bs<buffer>/seed<seed>/
   lr: 0.001
   batch_size: 8
   epochs_per_task: 1
-  alpha: 1.0                # weight of the replay term (DER: logit MSE; H2C: separation-buffer replay)
-  beta: 1.0                 # DER++: replayed task loss; H2C: completion-buffer replay
-  compare: 8                # B: memory samples each new sample's gradient is compared with (GSS, H2C)
-  replay_batch: 8           # memory samples replayed per step (A-GEM: the reference-gradient sample)
   device: auto              # auto (CUDA when available) | cpu | cuda[:i]
   eval_batch_size: 64
   threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
+
+methods:
+  # Each method's own settings; a run stage depends on its method's entry only (editing der reruns der's runs).
+  # alpha: weight of the replay term (DER: logit MSE; H2C: separation-buffer replay); beta: DER++'s replayed
+  # task loss, H2C's completion-buffer replay; compare: B, memory samples each new sample's gradient is
+  # compared with (GSS, H2C); replay_batch: memory samples replayed per step (A-GEM: the reference sample).
+  vanilla: {}
+  joint: {}
+  er: {replay_batch: 8}
+  der: {alpha: 1.0, replay_batch: 8}
+  derpp: {alpha: 1.0, beta: 1.0, replay_batch: 8}
+  agem: {replay_batch: 8}
+  gss: {compare: 8, replay_batch: 8}
+  h2c: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
+  h2c_sp_only: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
+  h2c_cp_only: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
+
+sweep:
+  # Which runs the reports need; dvc.yaml makes one train stage per combination.
+  seeds: [0, 1, 2]          # the paper reports mean/std over 10 runs
+  main_buffer: 200          # Tables II-III, Figs. 5-7 (total memory; H2C: |M_sp| = |M_cp| = half)
+  methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 8)
+  buffer_sizes: [100, 200, 400]           # Table IV / Fig. 8; must include main_buffer
+  extra_methods: [er, derpp, h2c_sp_only, h2c_cp_only]   # extra table rows (below a rule), at main_buffer
+  # vanilla and joint (no memory) run once per seed; their run directory is bs0.
 
 model:
   # Heatmap predictor (pipeline/train/model.py); read by ModelConfig.from_params. Loss/decoding constants of the

@@ -85,7 +85,8 @@ def main(
     """Print the table of median step times and ratios to Vanilla."""
     torch.set_num_threads(threads)
     p = load_params(params)
-    cfg = _Train(**{k: get(p, f'train.{k}') for k in ('lr', 'batch_size', 'alpha', 'beta', 'replay_batch', 'compare')})
+    cfg = _Train(**{k: get(p, f'train.{k}') for k in ('lr', 'batch_size')},
+                 **{k: get(p, f'methods.h2c.{k}') for k in ('alpha', 'beta', 'replay_batch', 'compare')})
     model_cfg = ModelConfig.from_params(p) if "model" in p else ModelConfig()
     shape = patch_shape(float(get(p, "preprocess.raster_resolution")))
     agents = int(get(p, "preprocess.max_agents"))

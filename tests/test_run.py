@@ -247,9 +247,11 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path) -> None:
     params = {
         "data": {"samples_dir": str(samples)},
         "model": dataclasses.asdict(MODEL),
-        "train": {"methods": ["der"], "seeds": [0], "buffer_sizes": [4], "runs_dir": str(tmp_path / "runs"),
-                  **dataclasses.asdict(CFG)},
+        "train": {"runs_dir": str(tmp_path / "runs"), **dataclasses.asdict(CFG)},
+        "methods": {"der": {"alpha": CFG.alpha, "replay_batch": CFG.replay_batch}},
     }
+    for key in ("alpha", "beta", "compare", "replay_batch"):
+        del params["train"][key]
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     app = typer.Typer()
     app.command()(train_stage.main)
@@ -267,12 +269,21 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path) -> None:
 
 
 def test_train_params_errors_name_the_key(tmp_path: Path) -> None:
-    params = {"train": dataclasses.asdict(CFG)}
-    assert TrainConfig.from_params(params) == CFG
-    del params["train"]["replay_batch"]
-    with pytest.raises(ValueError, match=r"missing key 'train.replay_batch'"):
-        TrainConfig.from_params(params)
+    protocol = {k: v for k, v in dataclasses.asdict(CFG).items() if k not in ("alpha", "beta", "compare", "replay_batch")}
+    settings = {"alpha": 1.0, "beta": 1.0, "compare": 2, "replay_batch": 2}
+    params = {"train": dict(protocol), "methods": {"h2c": dict(settings), "der": {"alpha": 0.5, "replay_batch": 2}}}
+    assert TrainConfig.from_params(params, "h2c") == CFG
+    # a method's unused settings are 0: editing h2c's entry cannot change der's configuration
+    assert TrainConfig.from_params(params, "der") == dataclasses.replace(CFG, alpha=0.5, beta=0, compare=0)
+    del params["methods"]["h2c"]["replay_batch"]
+    with pytest.raises(ValueError, match=r"missing key 'methods.h2c.replay_batch'"):
+        TrainConfig.from_params(params, "h2c")
+    params["methods"]["der"]["aplha"] = 1.0
+    with pytest.raises(ValueError, match=r"unknown key methods.der.aplha \(did you mean 'alpha'\?\)"):
+        TrainConfig.from_params(params, "der")
+    with pytest.raises(ValueError, match=r"missing key 'methods.gss'"):
+        TrainConfig.from_params(params, "gss")
     with pytest.raises(ValueError, match=r"train.batch_size must be a positive integer, got 0"):
-        TrainConfig.from_params({"train": {**dataclasses.asdict(CFG), "batch_size": 0}})
+        TrainConfig.from_params({**params, "train": {**protocol, "batch_size": 0}}, "vanilla")
     with pytest.raises(ValueError, match=r"train.device 'gpu0'"):
         Run("der", 0, 4, fake_stream(1), dataclasses.replace(CFG, device="gpu0"), tmp_path, lambda: HeatmapPredictor(MODEL, C))

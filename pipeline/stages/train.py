@@ -32,7 +32,7 @@ def main(
     """Train ``method`` over the task stream, evaluating after each task; checkpointed and resumable."""
     check_method(method, buffer_size)
     p = load_params(params)
-    cfg = TrainConfig.from_params(p)
+    cfg = TrainConfig.from_params(p, method)
     model_cfg = ModelConfig.from_params(p)
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]

@@ -37,6 +37,7 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
 from __future__ import annotations
 
 import contextlib
+import difflib
 import os
 import platform
 import subprocess
@@ -56,7 +57,7 @@ from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
 from pipeline.train import metrics
 from pipeline.errors import InputError
 from pipeline.io import atomic_path, write_json
-from pipeline.train.learners import MEMORY_FREE, METHODS, make_learner
+from pipeline.train.learners import MEMORY_FREE, METHODS, SETTINGS, make_learner
 from pipeline.data.loader import load_samples
 from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, get
@@ -80,7 +81,12 @@ _MODEL, _LEARNER, _SHUFFLE, _JOINT = 0, 1, 2, 3
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """The training protocol (params.yaml ``train:``; its lists of methods/seeds/buffer sizes are the sweep's)."""
+    """The training protocol (params.yaml ``train:``) and one method's settings (``methods.<method>:``).
+
+    ``alpha``, ``beta``, ``compare`` and ``replay_batch`` come from the method's own entry; a setting the
+    method does not read (:data:`pipeline.train.learners.SETTINGS`) is 0, so that editing one method's
+    entry changes only that method's runs.
+    """
 
     lr: float
     batch_size: int
@@ -94,14 +100,37 @@ class TrainConfig:
     threads: int
 
     @classmethod
-    def from_params(cls, params: dict[str, Any]) -> TrainConfig:
-        values = {f.name: get(params, f"train.{f.name}") for f in fields(cls)}
-        for name in ("batch_size", "epochs_per_task", "compare", "replay_batch", "eval_batch_size", "threads"):
-            if not isinstance(values[name], int) or isinstance(values[name], bool) or values[name] < 1:
-                raise ParamsError(f"params.yaml: train.{name} must be a positive integer, got {values[name]!r}")
+    def from_params(cls, params: dict[str, Any], method: str) -> TrainConfig:
+        """The protocol from ``train.*`` and ``method``'s settings from ``methods.<method>.*`` (names the bad key)."""
+        if method not in SETTINGS:
+            raise ParamsError(f"unknown method {method!r}; known methods: {', '.join(SETTINGS)}")
+        protocol = ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads")
+        values: dict[str, Any] = {name: get(params, f"train.{name}") for name in protocol}
+        # a method without settings (vanilla, joint) may omit its entry
+        entry = get(params, f"methods.{method}") if SETTINGS[method] else (params.get("methods") or {}).get(method)
+        entry = entry or {}
+        if not isinstance(entry, dict):
+            raise ParamsError(f"params.yaml: methods.{method} must be a mapping of settings, got {entry!r}")
+        for key in entry:
+            if key not in SETTINGS[method]:
+                hint = difflib.get_close_matches(str(key), SETTINGS[method], n=1)
+                known = ", ".join(SETTINGS[method]) or "none"
+                raise ParamsError(
+                    f"params.yaml: unknown key methods.{method}.{key}"
+                    + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                    + f"; {method} reads: {known}"
+                )
+        for name in ("alpha", "beta", "compare", "replay_batch"):
+            values[name] = get(params, f"methods.{method}.{name}") if name in SETTINGS[method] else 0
+        for name in ("batch_size", "epochs_per_task", "eval_batch_size", "threads", "compare", "replay_batch"):
+            section = "train" if name in protocol else f"methods.{method}"
+            if name in protocol or name in SETTINGS[method]:
+                if not isinstance(values[name], int) or isinstance(values[name], bool) or values[name] < 1:
+                    raise ParamsError(f"params.yaml: {section}.{name} must be a positive integer, got {values[name]!r}")
         for name in ("lr", "alpha", "beta"):
+            section = "train" if name in protocol else f"methods.{method}"
             if not isinstance(values[name], (int, float)) or isinstance(values[name], bool) or values[name] < 0:
-                raise ParamsError(f"params.yaml: train.{name} must be a non-negative number, got {values[name]!r}")
+                raise ParamsError(f"params.yaml: {section}.{name} must be a non-negative number, got {values[name]!r}")
         return cls(**values)
 
 

@@ -37,6 +37,17 @@ from pipeline.train.learners.vanilla import Vanilla
 METHODS: tuple[str, ...] = ("vanilla", "er", "der", "derpp", "gss", "agem", "h2c", "h2c_sp_only", "h2c_cp_only")
 #: Methods without memory (their ``buffer_size`` is ignored).
 MEMORY_FREE: frozenset[str] = frozenset({"vanilla"})
+#: The settings (params.yaml ``methods.<method>``) each run method reads; Joint is Vanilla's run mode.
+SETTINGS: dict[str, tuple[str, ...]] = {
+    "vanilla": (),
+    "joint": (),
+    "er": ("replay_batch",),
+    "der": ("alpha", "replay_batch"),
+    "derpp": ("alpha", "beta", "replay_batch"),
+    "gss": ("compare", "replay_batch"),
+    "agem": ("replay_batch",),
+    **{m: ("alpha", "beta", "compare", "replay_batch") for m in ("h2c", "h2c_sp_only", "h2c_cp_only")},
+}
 #: Methods whose memory admission compares against ``compare`` memory samples.
 SCORED: frozenset[str] = frozenset({"gss", "h2c", "h2c_sp_only"})
 
