@@ -3,11 +3,18 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+from pipeline.errors import InputError
+
+#: Hidden temporary siblings are named ``.<name>.<random>.tmp`` (ignored by git, see .gitignore).
+TMP_SUFFIX = ".tmp"
 
 
 @contextlib.contextmanager
@@ -15,11 +22,21 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is renamed onto ``path``.
 
     A failure or a kill leaves no partial file at ``path`` (only, at worst, a hidden
-    ``.tmp`` sibling that the next successful write ignores).
+    ``.<name>.*.tmp`` sibling; the next successful write of ``path`` removes such leftovers).
+    A parent that exists but is not a directory, or a ``path`` that is a directory, is an
+    :class:`~pipeline.errors.InputError` naming it.
     """
     path = Path(path)
+    for parent in (path.parent, *path.parent.parents):
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise InputError(f"{parent}: exists and is not a directory; expected a directory to write {path.name} into")
+            break
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; expected a file path to write")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    started = time.time()
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -28,6 +45,22 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+    _remove_stale_tmp(path, started)
+
+
+def _remove_stale_tmp(path: Path, before: float) -> None:
+    """Remove leftovers ``.<name>.*.tmp`` of earlier, killed writes of ``path`` (untouched since ``before``)."""
+    for leftover in path.parent.glob(f".{glob_escape(path.name)}.*{TMP_SUFFIX}"):
+        try:
+            if leftover.is_file() and leftover.stat().st_mtime < before:
+                leftover.unlink()
+        except OSError:
+            pass  # a concurrent writer's file, or already gone
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob metacharacters escaped."""
+    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
 
 
 def _umask() -> int:
@@ -36,7 +69,30 @@ def _umask() -> int:
     return mask
 
 
+def _first_non_finite(obj: Any, where: str = "") -> str | None:
+    """Dotted/indexed location of the first NaN/inf float in ``obj`` (``None`` when all finite)."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else (where or "<top>")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            found = _first_non_finite(v, f"{where}.{k}" if where else str(k))
+            if found:
+                return found
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            found = _first_non_finite(v, f"{where}[{i}]")
+            if found:
+                return found
+    return None
+
+
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
-    """Write ``obj`` as indented JSON, atomically."""
+    """Write ``obj`` as indented JSON, atomically. JSON has no NaN/Infinity: a non-finite number is a
+    ``ValueError`` naming the file and the key (nothing is written)."""
+    try:
+        text = json.dumps(obj, indent=2, sort_keys=False, allow_nan=False)
+    except ValueError:
+        where = _first_non_finite(obj)
+        raise ValueError(f"{path}: refusing to write a non-finite number (NaN/inf) at {where}; JSON has none") from None
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+        tmp.write_text(text + "\n")
