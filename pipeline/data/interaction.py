@@ -12,14 +12,23 @@ case (``frame_id`` 1..40, 10 Hz). ``case_id`` is written as a float (``1.0``). V
 :class:`InteractionFormatError` naming the file, the offending data rows (``data row N`` is the
 N-th row after the header, i.e. CSV line N + 1; both are given) or case, the column and what was
 expected. Nothing is dropped or repaired here.
+
+Before parsing, the file's bytes are scanned in bounded chunks (:func:`_scan_bytes`): a NUL
+byte, invalid UTF-8, a line longer than :data:`MAX_LINE_BYTES` or a row with another number of
+fields than the header is reported with its CSV line, so a corrupt or huge non-CSV file never
+reaches the parser (whose memory would grow with the longest line). Values are checked for
+plausibility, not only finiteness (:data:`LIMITS`; positions also against the map's area when
+the caller gives ``bounds``), and ``timestamp_ms`` must advance 100 ms per frame within a case.
 """
 from __future__ import annotations
 
+import codecs
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, clip, cut
 from pipeline.io import atomic_path
 
 N_FRAMES = 40
@@ -48,6 +57,24 @@ COLUMNS: tuple[str, ...] = tuple(CSV_SCHEMA)
 REQUIRED_ALL = ("x", "y", "vx", "vy")
 REQUIRED_CAR = ("psi_rad", "length", "width")
 
+#: Plausible ranges (inclusive; length/width exclude 0) of the measurements, checked per row:
+#: |x|, |y| (m), |vx|, |vy| and the speed (m/s), |psi_rad| (rad), car length and width (m).
+LIMITS: dict[str, float] = {
+    "position": 1e7,  # absolute |x|, |y|: beyond any local or UTM map frame
+    "speed": 100.0,  # 360 km/h
+    "psi_rad": 2 * np.pi + 1e-6,
+    "length": 30.0,
+    "width": 6.0,
+}
+#: Frame spacing of ``timestamp_ms`` (10 Hz).
+FRAME_MS = 100
+#: Longest CSV line accepted (bytes); INTERACTION rows are about 100 bytes.
+MAX_LINE_BYTES = 1024
+#: Largest ``case_id``/track number (exact in float64 / int64).
+MAX_CASE_ID = 2**53
+MAX_TRACK_DIGITS = 18
+
+_SCAN_CHUNK = 1 << 23
 _MAX_LISTED = 5
 _ROW = "row"  # 1-based data-row index added while validating
 
@@ -81,11 +108,86 @@ def _cases_text(cases: list[int], total: int) -> str:
     return f"case{'s' if total > 1 else ''} {shown}{more}"
 
 
+def _line_of(newlines: np.ndarray, first_line: int, index: int) -> int:
+    """CSV line number of byte ``index`` of a chunk whose first byte is on line ``first_line``."""
+    return first_line + int(np.searchsorted(newlines, index))
+
+
+def _scan_bytes(path: Path) -> tuple[int, int] | None:
+    """Scan the raw bytes in bounded chunks. Raises for a NUL byte, invalid UTF-8 or an over-long
+    line (naming the CSV line); returns the first data line (line >= 2) whose number of fields
+    differs from the header's, as ``(line, fields)``, or None (checked after the header)."""
+    line = 1  # line number of the current chunk's first byte
+    carry_len = carry_commas = 0  # the unfinished line at the end of the previous chunk
+    header_fields: int | None = None
+    bad_fields: tuple[int, int] | None = None
+    quoted = False  # quoted fields may hold commas: leave field counting to the parser
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.read(_SCAN_CHUNK)
+            final = not chunk
+            a = np.frombuffer(chunk, dtype=np.uint8)
+            nl = np.flatnonzero(a == 10)
+            nul = np.flatnonzero(a == 0)
+            if nul.size:
+                at = _line_of(nl, line, int(nul[0]))
+                raise InteractionFormatError(
+                    f"{path}: CSV line {at}: NUL byte (binary data); expected a text CSV file"
+                )
+            try:
+                if final or decoder.getstate()[0] or (a.size and a.max() >= 128):  # ASCII needs no decoding
+                    decoder.decode(chunk, final=final)
+            except UnicodeDecodeError as exc:
+                at = _line_of(nl, line, max(int(exc.start) - 3, 0))
+                raise InteractionFormatError(f"{path}: CSV line {at}: not valid UTF-8 text; expected a text CSV file") from None
+            if final:
+                if carry_len:  # last line without a newline
+                    nl_len, nl_commas = np.array([carry_len]), np.array([carry_commas])
+                else:
+                    break
+            else:
+                quoted = quoted or bool((a == 34).any())
+                comma_pos = np.flatnonzero(a == 44)
+                if nl.size:
+                    before = np.concatenate([[-1], nl[:-1]])
+                    nl_len = nl - before - 1
+                    nl_len[0] += carry_len
+                    upto = np.searchsorted(comma_pos, nl)  # commas before each newline
+                    nl_commas = np.diff(upto, prepend=0)
+                    nl_commas[0] += carry_commas
+                    carry_len = len(a) - int(nl[-1]) - 1
+                    carry_commas = len(comma_pos) - int(upto[-1])
+                else:
+                    nl_len = nl_commas = np.zeros(0, dtype=np.int64)
+                    carry_len += len(a)
+                    carry_commas += len(comma_pos)
+            too_long = np.flatnonzero(nl_len > MAX_LINE_BYTES)
+            if too_long.size or carry_len > MAX_LINE_BYTES:
+                at = line + int(too_long[0]) if too_long.size else line + len(nl_len)
+                raise InteractionFormatError(
+                    f"{path}: CSV line {at} is longer than {MAX_LINE_BYTES} bytes; expected INTERACTION rows "
+                    f"({len(COLUMNS)} short fields)"
+                )
+            if nl_len.size and header_fields is None:
+                header_fields = int(nl_commas[0]) + 1
+            if not quoted and bad_fields is None and header_fields is not None:
+                fields = nl_commas + 1
+                wrong = np.flatnonzero(fields != header_fields)
+                wrong = wrong[line + wrong >= 2]
+                if wrong.size:
+                    bad_fields = (line + int(wrong[0]), int(fields[wrong[0]]) if nl_len[wrong[0]] else 0)
+            line += len(nl_len)
+            if final:
+                break
+    return bad_fields
+
+
 def _check_header(path: Path) -> None:
     try:
         header = pl.read_csv(path, n_rows=0, infer_schema=False).columns
     except (pl.exceptions.NoDataError, pl.exceptions.ComputeError) as exc:
-        raise InteractionFormatError(f"{path}: not a readable CSV file ({exc})") from None
+        raise InteractionFormatError(f"{path}: not a readable CSV file ({cut(str(exc), 120)})") from None
     missing = [c for c in COLUMNS if c not in header]
     unexpected = [c for c in header if c not in CSV_SCHEMA]
     if missing or unexpected or len(header) != len(set(header)):
@@ -93,7 +195,7 @@ def _check_header(path: Path) -> None:
         if missing:
             parts.append(f"missing column(s) {', '.join(map(repr, missing))}")
         if unexpected:
-            parts.append(f"unexpected column(s) {', '.join(map(repr, unexpected))}")
+            parts.append(f"unexpected column(s) {', '.join(map(clip, unexpected[:_MAX_LISTED]))}")
         if len(header) != len(set(header)):
             parts.append("duplicate column names")
         raise InteractionFormatError(
@@ -112,15 +214,20 @@ def _locate_parse_error(path: Path) -> None:
             text.is_not_null() & (text.str.strip_chars() != "") & text.cast(dtype, strict=False).is_null()
         )
         kind = "an integer" if dtype == pl.Int64() else "a number"
-        _fail_rows(path, bad, column, f"{kind}, found {bad[column][0]!r}" if bad.height else kind)
+        if dtype == pl.Int64() and bad.height:
+            kind += " in the int64 range"
+        _fail_rows(path, bad, column, f"{kind}, found {clip(bad[column][0])}" if bad.height else kind)
 
 
 def _read_typed(path: Path) -> pl.DataFrame:
     try:
         return pl.scan_csv(path, schema_overrides=CSV_SCHEMA).with_row_index(_ROW, offset=1).collect()
-    except pl.exceptions.ComputeError as exc:
-        _locate_parse_error(path)
-        raise InteractionFormatError(f"{path}: could not be parsed: {exc}") from None
+    except pl.exceptions.PolarsError as exc:
+        try:
+            _locate_parse_error(path)
+        except pl.exceptions.PolarsError:
+            pass
+        raise InteractionFormatError(f"{path}: could not be parsed as CSV: {cut(' '.join(str(exc).split()), 160)}") from None
 
 
 def _check_rows(path: Path, df: pl.DataFrame) -> None:
@@ -135,6 +242,12 @@ def _check_rows(path: Path, df: pl.DataFrame) -> None:
     )
     _fail_rows(
         path,
+        df.filter((pl.col("case_id") < 0) | (pl.col("case_id") > MAX_CASE_ID)),
+        "case_id",
+        f"a whole number in 0..{MAX_CASE_ID}",
+    )
+    _fail_rows(
+        path,
         df.filter(~pl.col("agent_type").is_in(AGENT_TYPES)),
         "agent_type",
         f"one of {', '.join(map(repr, AGENT_TYPES))}",
@@ -142,15 +255,15 @@ def _check_rows(path: Path, df: pl.DataFrame) -> None:
     is_car = pl.col("agent_type") == CAR
     _fail_rows(
         path,
-        df.filter(is_car & ~pl.col("track_id").str.contains(r"^[0-9]+$")),
+        df.filter(is_car & ~pl.col("track_id").str.contains(rf"^[0-9]{{1,{MAX_TRACK_DIGITS}}}$")),
         "track_id",
-        "an integer track id in a 'car' row",
+        f"an integer track id (at most {MAX_TRACK_DIGITS} digits) in a 'car' row",
     )
     _fail_rows(
         path,
-        df.filter(~is_car & ~pl.col("track_id").str.contains(r"^P[0-9]+$")),
+        df.filter(~is_car & ~pl.col("track_id").str.contains(rf"^P[0-9]{{1,{MAX_TRACK_DIGITS}}}$")),
         "track_id",
-        f"a track id like 'P12' in a {PEDESTRIAN!r} row",
+        f"a track id like 'P12' (at most {MAX_TRACK_DIGITS} digits) in a {PEDESTRIAN!r} row",
     )
     for column in REQUIRED_ALL:
         value = pl.col(column)
@@ -169,6 +282,47 @@ def _check_rows(path: Path, df: pl.DataFrame) -> None:
         "frame_id",
         f"an integer in 1..{N_FRAMES}",
     )
+    _check_plausible(path, df, is_car)
+
+
+def _check_plausible(path: Path, df: pl.DataFrame, is_car: pl.Expr) -> None:
+    """Finite values can still be absurd (1e308 overflows every derived feature): physical ranges."""
+    lim = LIMITS
+    for column in ("x", "y"):
+        _fail_rows(path, df.filter(pl.col(column).abs() > lim["position"]), column,
+                   f"a coordinate within +-{lim['position']:g} m (map frame)")
+    for column in ("vx", "vy"):
+        _fail_rows(path, df.filter(pl.col(column).abs() > lim["speed"]), column,
+                   f"a velocity component within +-{lim['speed']:g} m/s")
+    _fail_rows(path, df.filter((pl.col("vx") ** 2 + pl.col("vy") ** 2).sqrt() > lim["speed"]), "vx",
+               f"a speed |(vx, vy)| of at most {lim['speed']:g} m/s")
+    _fail_rows(path, df.filter(is_car & (pl.col("psi_rad").abs() > lim["psi_rad"])), "psi_rad",
+               "a heading within +-2 pi rad in a 'car' row")
+    for column in ("length", "width"):
+        value = pl.col(column)
+        _fail_rows(path, df.filter(is_car & ((value <= 0) | (value > lim[column]))), column,
+                   f"a {column} in (0, {lim[column]:g}] m in a 'car' row")
+
+
+def _check_bounds(path: Path, df: pl.DataFrame, bounds: tuple[float, float, float, float]) -> None:
+    """Positions within the map's area ``bounds = (x_min, y_min, x_max, y_max)`` (m)."""
+    x0, y0, x1, y1 = bounds
+    area = f"within the map's area (x {x0:.0f}..{x1:.0f} m, y {y0:.0f}..{y1:.0f} m, margin included)"
+    _fail_rows(path, df.filter((pl.col("x") < x0) | (pl.col("x") > x1)), "x", f"an x {area}")
+    _fail_rows(path, df.filter((pl.col("y") < y0) | (pl.col("y") > y1)), "y", f"a y {area}")
+
+
+def _check_timestamps(path: Path, df: pl.DataFrame) -> None:
+    """Within a case, ``timestamp_ms`` advances :data:`FRAME_MS` per frame (the same offset on every row)."""
+    offset = (pl.col("timestamp_ms") - FRAME_MS * pl.col("frame_id")).alias("offset")
+    first = df.select("case_id", offset, _ROW).group_by("case_id").agg(pl.col("offset").sort_by(_ROW).first().alias("ref"))
+    bad = df.with_columns(offset).join(first, on="case_id").filter(pl.col("offset") != pl.col("ref")).sort(_ROW)
+    if bad.height:
+        r = bad.row(0, named=True)
+        expect = r["ref"] + FRAME_MS * r["frame_id"]
+        _fail_rows(path, bad, "timestamp_ms",
+                   f"{FRAME_MS} ms per frame within case {r['case_id']} (frame_id {r['frame_id']} -> {expect}, "
+                   f"found {r['timestamp_ms']})")
 
 
 def _check_structure(path: Path, df: pl.DataFrame, split: str | None) -> None:
@@ -224,7 +378,8 @@ def split_of(path: str | Path) -> str | None:
     return None
 
 
-def read_tracks(path: str | Path, split: str | None = None) -> pl.DataFrame:
+def read_tracks(path: str | Path, split: str | None = None,
+                bounds: tuple[float, float, float, float] | None = None) -> pl.DataFrame:
     """Read and validate one INTERACTION track file.
 
     ``split`` ("train" | "val") defaults to the one in the file name (:func:`split_of`); on the
@@ -232,19 +387,34 @@ def read_tracks(path: str | Path, split: str | None = None) -> pl.DataFrame:
     (its target). Returns the file's rows in file order with the columns of :data:`COLUMNS`,
     ``case_id`` as Int64, ``track_id`` as String, ``frame_id``/``timestamp_ms`` as Int64 and the
     measurements as Float64 (null ``psi_rad``/``length``/``width`` for pedestrians/bicycles).
-    Raises :class:`InteractionFormatError` (file, rows or case, column, expectation), also for a
-    missing file.
+    ``bounds`` ``(x_min, y_min, x_max, y_max)`` (m): every position must lie in it (the map's
+    area plus a margin). Raises :class:`InteractionFormatError` (file, rows or case, column,
+    expectation), also for a missing file.
     """
     path = Path(path)
     if not path.is_file():
         raise InteractionFormatError(f"{path}: track file not found (expected an INTERACTION v1.2 CSV)")
     split = split if split is not None else split_of(path)
+    try:
+        bad_fields = _scan_bytes(path)
+    except OSError as exc:
+        raise InteractionFormatError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     _check_header(path)
+    if bad_fields is not None:
+        line, fields = bad_fields
+        found = "an empty line" if fields == 0 else f"{fields} fields"
+        raise InteractionFormatError(
+            f"{path}: data row {line - 1} (CSV line {line}): found {found}; expected {len(COLUMNS)} "
+            f"comma-separated fields like the header ({', '.join(COLUMNS)})"
+        )
     df = _read_typed(path)
     if df.height == 0:
         raise InteractionFormatError(f"{path}: no data rows after the header; expected agent rows")
     _check_rows(path, df)
+    if bounds is not None:
+        _check_bounds(path, df, bounds)
     df = df.with_columns(pl.col("case_id").cast(pl.Int64))
+    _check_timestamps(path, df)
     _check_structure(path, df, split)
     return df.select(COLUMNS)
 
