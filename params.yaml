@@ -30,14 +30,14 @@ simulate:
   stop_dwell: 1.0           # standstill at an all-way-stop line (s)
   profiles:
     default:
-      train_samples: {MA: 320, FT: 320, LN: 320, ZS2: 320, OF: 320, EP0: 320, GL: 320, ZS0: 320}
-      val_cases: {MA: 60, FT: 60, LN: 60, ZS2: 60, OF: 60, EP0: 60, GL: 60, ZS0: 60}
+      train_samples: {MA: 800, FT: 800, LN: 800, ZS2: 800, OF: 800, EP0: 800, GL: 800, ZS0: 800}
+      val_cases: {MA: 150, FT: 150, LN: 150, ZS2: 150, OF: 150, EP0: 150, GL: 150, ZS0: 150}
     paper:
       train_samples: {MA: 33456, FT: 66256, LN: 3400, ZS2: 15400, OF: 7904, EP0: 9136, GL: 81640, ZS0: 35512}
       val_cases: {MA: 1178, FT: 2452, LN: 238, ZS2: 1043, OF: 568, EP0: 556, GL: 3050, ZS0: 1084}
 
 preprocess:
-  raster_resolution: 1.0    # metres per raster pixel; extent lateral [-23, 23] m x longitudinal [-12, 75] m
+  raster_resolution: 2.0    # metres per raster pixel (paper profile: 1.0); extent lateral [-23, 23] m x longitudinal [-12, 75] m
   max_agents: 12            # agent slots per sample: the target, then its 11 nearest neighbours at t_c
   max_targets_per_case: 8   # train split; val split: one target per case, the complete car nearest the agents' centroid at t_c
   seed: 0                   # deterministic choice of train targets when a case has more than max_targets_per_case
@@ -51,6 +51,7 @@ train:
   epochs_per_task: 1
   device: auto              # auto (CUDA when available) | cpu | cuda[:i]
   eval_batch_size: 64
+  snapshots: [1, 4, 8]      # keep the model weights after these many tasks (the case-study figure, Fig. 6)
   threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
 
 methods:

@@ -72,6 +72,16 @@ def read(out: Path, name: str) -> dict:
     return json.loads((out / name).read_text())
 
 
+def test_snapshots_hold_the_model_after_the_asked_rows(tmp_path: Path) -> None:
+    run = make_run(tmp_path)
+    run.snapshots = frozenset({1})
+    run.execute()
+    assert [p.name for p in (tmp_path / "snapshots").iterdir()] == ["model_T1.pt"]
+    state = torch.load(tmp_path / "snapshots" / "model_T1.pt", weights_only=True)
+    model = HeatmapPredictor(MODEL, C)
+    model.load_state_dict(state)  # loads into a fresh predictor of the run's configuration
+
+
 def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     summary = make_run(tmp_path).execute()
     assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "buffer.json", "run.json", "checkpoint.pt"}
@@ -86,7 +96,8 @@ def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     assert buffer[0] == {"after": "MA", "slots": {"MA": 6, "FT": 0}}
     assert sum(buffer[1]["slots"].values()) == 6
     run = read(tmp_path, "run.json")
-    assert set(run["wall_time_s"]) == {"T1 MA", "T2 FT"}
+    assert [w["unit"] for w in run["wall_time_s"]] == ["T1 MA", "T2 FT"]
+    assert all(w["train_s"] > 0 and w["eval_s"] > 0 for w in run["wall_time_s"])
     env = run["environment"]
     assert env["torch"] == torch.__version__.split("+")[0] or env["torch"].startswith(torch.__version__.split("+")[0])
     assert {"python", "numpy", "polars", "lanelet2", "device", "git_commit"} <= set(env)

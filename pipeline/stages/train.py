@@ -6,8 +6,9 @@ the same command on a killed run resumes from its last checkpoint.
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 from rich.console import Console
@@ -15,9 +16,27 @@ from rich.table import Table
 
 from pipeline.errors import clean_errors
 from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
-from pipeline.params import get, load_params
-from pipeline.train.run import Run, TrainConfig, check_method, default_run_dir, load_stream
+from pipeline.params import ParamsError, get, load_params
+from pipeline.train.run import (
+    CHECKPOINT,
+    SNAPSHOT_DIR,
+    Run,
+    StaleCheckpointError,
+    TrainConfig,
+    check_method,
+    default_run_dir,
+    load_stream,
+)
 from pipeline.tasks import TASKS
+
+
+def _snapshot_rows(params: dict[str, Any]) -> tuple[int, ...]:
+    """``train.snapshots``: the rows (1-based task counts) after which the model's weights are kept."""
+    rows = params.get("train", {}).get("snapshots", [])
+    if not isinstance(rows, list) or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= len(TASKS)
+                                             for k in rows):
+        raise ParamsError(f"params.yaml: train.snapshots must be a list of task counts in 1..{len(TASKS)}, got {rows!r}")
+    return tuple(rows)
 
 
 @clean_errors
@@ -28,8 +47,16 @@ def main(
     buffer_size: int = typer.Option(..., "--buffer-size", help="Total memory of the method (ignored by vanilla/joint)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
     tasks: Optional[int] = typer.Option(None, "--tasks", help=f"Run only the first N tasks (default: all {len(TASKS)})."),
+    restart_stale: bool = typer.Option(
+        False, "--restart-stale",
+        help="Start over when the run directory's checkpoint is of another configuration (DVC reruns a changed stage so).",
+    ),
 ) -> None:
-    """Train ``method`` over the task stream, evaluating after each task; checkpointed and resumable."""
+    """Train ``method`` over the task stream, evaluating after each task; checkpointed and resumable.
+
+    A checkpoint of the same configuration is resumed; one of another configuration is an error, or,
+    with ``--restart-stale`` (as ``dvc repro`` runs the stage after a params or code change), removed.
+    """
     check_method(method, buffer_size)
     p = load_params(params)
     cfg = TrainConfig.from_params(p, method)
@@ -43,9 +70,23 @@ def main(
         "data": {"samples_dir": str(get(p, "data.samples_dir"))},
         "model": {**model_cfg.as_dict(), "parameters": n_parameters},
     }
-    summary = Run(
-        method, seed, buffer_size, stream, cfg, out_dir, lambda: HeatmapPredictor(model_cfg, in_channels), params=used
-    ).execute()
+    snapshots = _snapshot_rows(p)
+
+    def run() -> Run:
+        return Run(
+            method, seed, buffer_size, stream, cfg, out_dir, lambda: HeatmapPredictor(model_cfg, in_channels),
+            params=used, snapshots=snapshots,
+        )
+
+    try:
+        summary = run().execute()
+    except StaleCheckpointError as exc:
+        if not restart_stale:
+            raise
+        Console().print(f"{exc.args[0].split(':')[0]}: stale checkpoint removed, starting over", highlight=False)
+        (out_dir / CHECKPOINT).unlink()
+        shutil.rmtree(out_dir / SNAPSHOT_DIR, ignore_errors=True)
+        summary = run().execute()
     table = Table(title=f"{method} seed {seed} buffer {buffer_size}: after T{summary['rows_done'][-1] + 1}")
     for column in ("task", "FDE (m)", "MR", "MR 2 m"):
         table.add_column(column)

@@ -30,6 +30,8 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
   of :func:`pipeline.train.metrics.group_summary` for the groups completed so far;
 * ``buffer.json``: after each task, how many memory slots hold samples of each task;
 * ``run.json``: the params used, the environment, wall time per task;
+* ``snapshots/model_T<k>.pt``: the model's weights after row k (1-based) of the matrices, for
+  each k of the ``snapshots`` argument (params ``train.snapshots``; the case-study figure's);
 * ``checkpoint.pt``: model, optimiser, learner buffers and generator, torch RNG states, R so
   far, the tasks done. A run restarted on the same directory resumes after its last
   checkpoint and ends with exactly the numbers of an uninterrupted run (on the CPU).
@@ -74,9 +76,21 @@ RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
 #: Matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`.
 MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
 CHECKPOINT = "checkpoint.pt"
+#: Model weights after row k (1-based) is filled: ``snapshots/model_T<k>.pt`` (state dict, weights_only loadable).
+SNAPSHOT_DIR = "snapshots"
+
+
+class StaleCheckpointError(InputError):
+    """The run directory's checkpoint was written by a different run configuration."""
 
 # Purposes of the derived seeds.
 _MODEL, _LEARNER, _SHUFFLE, _JOINT = 0, 1, 2, 3
+
+
+#: Every key of params.yaml ``train:`` (the protocol, the run directory root, the snapshot rows).
+TRAIN_KEYS: tuple[str, ...] = (
+    "runs_dir", "lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads", "snapshots",
+)
 
 
 @dataclass(frozen=True)
@@ -106,6 +120,13 @@ class TrainConfig:
             raise ParamsError(f"unknown method {method!r}; known methods: {', '.join(SETTINGS)}")
         protocol = ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads")
         values: dict[str, Any] = {name: get(params, f"train.{name}") for name in protocol}
+        for key in get(params, "train"):
+            if key not in TRAIN_KEYS:
+                hint = difflib.get_close_matches(str(key), TRAIN_KEYS, n=1)
+                raise ParamsError(
+                    f"params.yaml: unknown key train.{key}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                    + f"; known: {', '.join(TRAIN_KEYS)}"
+                )
         # a method without settings (vanilla, joint) may omit its entry
         entry = get(params, f"methods.{method}") if SETTINGS[method] else (params.get("methods") or {}).get(method)
         entry = entry or {}
@@ -291,6 +312,7 @@ class Run:
         loss_fn: LossFn = task_loss,
         params: dict[str, Any] | None = None,
         progress: bool = True,
+        snapshots: tuple[int, ...] = (),
     ) -> None:
         check_method(method, buffer_size)
         if not stream:
@@ -300,6 +322,7 @@ class Run:
         self.model_factory, self.loss_fn = model_factory, loss_fn
         self.params = params or {}
         self.show_progress = progress
+        self.snapshots = frozenset(snapshots)
         try:
             self.device = resolve_device(cfg.device)
         except RuntimeError:
@@ -352,7 +375,7 @@ class Run:
         state = torch.load(path, map_location="cpu", weights_only=False)
         if state["identity"] != self.identity:
             keys = sorted(k for k in self.identity if state["identity"].get(k) != self.identity[k])
-            raise InputError(
+            raise StaleCheckpointError(
                 f"{path}: checkpoint of a different run configuration (differs in: {', '.join(keys)}); "
                 "remove the run directory or choose another --out"
             )
@@ -396,6 +419,9 @@ class Run:
                 self._evaluate(learner.model, unit.row)
                 self.wall.append({"train_s": t1 - t0, "eval_s": time.perf_counter() - t1})
                 self.composition.append(self._composition(learner, unit.row))
+                if unit.row + 1 in self.snapshots:
+                    with atomic_path(self.out_dir / SNAPSHOT_DIR / f"model_T{unit.row + 1}.pt") as tmp:
+                        torch.save({name: t.detach().cpu() for name, t in learner.model.state_dict().items()}, tmp)
                 with atomic_path(self.out_dir / CHECKPOINT) as tmp:
                     torch.save(self._checkpoint_state(learner, k + 1), tmp)
                 summary = self._write_outputs(k + 1, env)
@@ -445,6 +471,11 @@ class Run:
         write_json(self.out_dir / "buffer.json", {"tasks": shorts, "after_each_task": self.composition})
         write_json(
             self.out_dir / "run.json",
-            {"config": self.identity, "environment": env, "wall_time_s": dict(zip((u.label for u in self.units), self.wall))},
+            {
+                "config": self.identity,
+                "environment": env,
+                # a list, so that `dvc metrics diff` shows configuration changes, not timings
+                "wall_time_s": [{"unit": u.label, **w} for u, w in zip(self.units, self.wall)],
+            },
         )
         return summary
