@@ -65,8 +65,9 @@ import pyarrow.parquet as pq
 
 from pipeline.data.frames import heading_to_local, vector_to_local, world_to_local
 from pipeline.data.interaction import CAR, N_FRAMES
+from pipeline.errors import InputError, clip
 from pipeline.io import atomic_path
-from pipeline.params import ParamsError, params_hash
+from pipeline.params import ParamsError, check_keys, number, params_hash
 
 SCHEMA_VERSION = "1"
 META_SCHEMA_VERSION = b"h2c.schema_version"
@@ -89,6 +90,15 @@ LONGITUDINAL_EXTENT = (-12.0, 75.0)
 PatchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 DEFAULT_CHUNK_CASES = 256
+
+#: Keys of params.yaml's ``preprocess:`` section (the first four are required).
+PREPROCESS_KEYS: tuple[str, ...] = ("raster_resolution", "max_agents", "max_targets_per_case", "seed", "max_off_map_share")
+#: Keys that only set a check (they do not change the samples), left out of the params hash.
+CHECK_ONLY_KEYS: tuple[str, ...] = ("max_off_map_share",)
+#: Default largest share of a split's targets allowed off the map's drivable area.
+DEFAULT_MAX_OFF_MAP_SHARE = 0.05
+MIN_RESOLUTION = 0.1  # m per pixel (870 x 460 pixels per channel)
+MAX_AGENTS = 1000
 _BULK_COLUMNS = ("agents", "agents_valid", "future", "raster")
 
 
@@ -119,28 +129,34 @@ class PreprocessConfig:
     max_agents: int  # agent slots per sample, target included
     max_targets_per_case: int  # train split cap
     seed: int  # train target choice
+    max_off_map_share: float = DEFAULT_MAX_OFF_MAP_SHARE  # a check, not a sample setting (not hashed)
 
     @classmethod
     def from_params(cls, section: dict[str, Any], source: str = "params.yaml") -> PreprocessConfig:
-        """Build from the ``preprocess`` mapping; :class:`ParamsError` names a missing/bad key."""
-        values: dict[str, Any] = {}
-        for key, kind, low in (
-            ("raster_resolution", float, 0.0),
-            ("max_agents", int, 1),
-            ("max_targets_per_case", int, 1),
-            ("seed", int, 0),
-        ):
+        """Build from the ``preprocess`` mapping; :class:`ParamsError` names a missing/bad/unknown key."""
+        check_keys(section, PREPROCESS_KEYS, "preprocess", source)
+        for key in PREPROCESS_KEYS[:4]:
             if key not in section:
                 raise ParamsError(f"{source}: missing key 'preprocess.{key}'")
-            value = section[key]
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            ok = ok and (kind is float or float(value).is_integer())
-            ok = ok and (value > low if kind is float else value >= low)
-            if not ok:
-                expect = "a positive number" if kind is float else f"an integer >= {low}"
-                raise ParamsError(f"{source}: 'preprocess.{key}' is {value!r}; expected {expect}")
-            values[key] = kind(value)
-        return cls(**values)
+        res = number(section["raster_resolution"], "'preprocess.raster_resolution'", low=MIN_RESOLUTION,
+                     high=1.0, source=source)
+        spans = (LATERAL_EXTENT[1] - LATERAL_EXTENT[0], LONGITUDINAL_EXTENT[1] - LONGITUDINAL_EXTENT[0])
+        if any(abs(span / res - round(span / res)) > 1e-6 for span in spans):
+            raise ParamsError(
+                f"{source}: 'preprocess.raster_resolution' is {clip(section['raster_resolution'])}; expected a "
+                f"resolution that divides the raster extent ({spans[0]:g} m x {spans[1]:g} m) into whole pixels, "
+                "i.e. 1/k m: 1.0, 0.5, 0.25, 0.2, ..."
+            )
+        return cls(
+            raster_resolution=res,
+            max_agents=number(section["max_agents"], "'preprocess.max_agents'", integer=True, low=1,
+                              high=MAX_AGENTS, source=source),
+            max_targets_per_case=number(section["max_targets_per_case"], "'preprocess.max_targets_per_case'",
+                                        integer=True, low=1, high=MAX_AGENTS, source=source),
+            seed=number(section["seed"], "'preprocess.seed'", integer=True, low=0, high=2**63 - 1, source=source),
+            max_off_map_share=number(section.get("max_off_map_share", DEFAULT_MAX_OFF_MAP_SHARE),
+                                     "'preprocess.max_off_map_share'", low=0.0, high=1.0, source=source),
+        )
 
     def raster_hw(self) -> tuple[int, int]:
         """Raster rows (longitudinal) and columns (lateral) at this resolution."""
@@ -168,6 +184,7 @@ class SampleSummary:
     incomplete_cars: int = 0  # cars never used as targets: track misses frames of 1..40
     complete_cars_unused: int = 0  # complete cars not chosen (train: over the cap; val: one per case)
     cases_without_target: int = 0  # cases with no complete car (no sample)
+    off_map: int = 0  # targets whose position at t_c lies off the map's drivable area
 
     def lines(self) -> list[str]:
         """Human-readable report of the counts."""
@@ -176,13 +193,15 @@ class SampleSummary:
             f"({self.rows} rows, {self.tracks} agents, {self.cars} cars, {self.complete_cars} with complete tracks)",
             f"  skipped on purpose: {self.incomplete_cars} cars with incomplete tracks (not targets), "
             f"{self.complete_cars_unused} complete cars not chosen as targets, "
-            f"{self.cases_without_target} cases without a complete car",
+            f"{self.cases_without_target} cases without a complete car"
+            + (f"; {self.off_map} targets off the drivable area" if self.off_map else ""),
         ]
 
 
 def stage_params(preprocess: dict[str, Any], scenario: str) -> dict[str, Any]:
-    """Exactly the parameters the preprocess stage reads for one scenario (hashed into the file)."""
-    return {"preprocess": preprocess, "scenario": scenario}
+    """The parameters that determine one scenario's samples (hashed into the file): the ``preprocess``
+    section without its check-only keys (:data:`CHECK_ONLY_KEYS`), and the scenario."""
+    return {"preprocess": {k: v for k, v in preprocess.items() if k not in CHECK_ONLY_KEYS}, "scenario": scenario}
 
 
 def arrow_schema(shapes: Shapes) -> pa.Schema:
@@ -434,16 +453,24 @@ def write_samples(
     n_channels: int,
     chunk_cases: int = DEFAULT_CHUNK_CASES,
     on_cases: Callable[[int], None] | None = None,
+    drivable: Callable[[np.ndarray], np.ndarray] | None = None,
+    source: str | Path | None = None,
 ) -> SampleSummary:
     """Build all samples of one validated track file (:func:`pipeline.data.interaction.read_tracks`) and
     write them to ``out_path`` (Parquet, zstd, one row group per chunk of ``chunk_cases`` cases),
     atomically. ``preprocess`` is the params section (hashed into the file metadata with the
     scenario); ``patches`` crops the map raster (uint8 [N, n_channels, H, W]); ``on_cases(k)`` is
     called after each chunk with its number of cases (progress). Returns the counts.
+
+    Refused, leaving no file (:class:`~pipeline.errors.InputError` naming ``source``, the track file,
+    when given): a split that yields 0 samples; a derived value (features, future, speeds) that is not
+    finite; and, when ``drivable(world_xy [N, 2]) -> bool [N]`` is given, more than
+    ``preprocess.max_off_map_share`` of the targets off the map's drivable area at t_c.
     """
     if split not in SPLITS:
         raise ValueError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
     cfg = PreprocessConfig.from_params(preprocess)
+    where = f"{source}: " if source is not None else ""
     shapes = cfg.shapes(n_channels)
     schema = arrow_schema(shapes)
     stage = stage_params(preprocess, scenario)
@@ -478,6 +505,10 @@ def write_samples(
             _count(summary, dense, chosen)
             if chosen.any():
                 arrays = _build(dense, chosen, cfg)
+                _check_finite(arrays, where, scenario, split)
+                if drivable is not None:
+                    origin_xy = np.stack([arrays["origin_x"], arrays["origin_y"]], axis=-1)
+                    summary.off_map += int((~np.asarray(drivable(origin_xy), dtype=bool)).sum())
                 raster = patches(np.stack([arrays["origin_x"], arrays["origin_y"]], axis=-1), arrays["origin_psi"])
                 expected = (len(arrays["case_id"]), shapes.C, shapes.H, shapes.W)
                 if raster.shape != expected or raster.dtype != np.uint8:
@@ -490,4 +521,38 @@ def write_samples(
                 on_cases(c1 - c0)
         if pending is not None:
             pending.result()
+        _check_summary(summary, cfg, where, drivable is not None)
     return summary
+
+
+def _check_finite(arrays: dict[str, np.ndarray], where: str, scenario: str, split: str) -> None:
+    """Every derived value must be finite (the reader's ranges make this hold; a last guard)."""
+    for name, a in arrays.items():
+        if a.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(
+                f"{where}{scenario} {split}: case {arrays['case_id'][i]}, track {arrays['track_id'][i]}: "
+                f"derived {name!r} is not finite ({int(bad.sum())} samples); expected plausible positions, "
+                "velocities and sizes"
+            )
+
+
+def _check_summary(summary: SampleSummary, cfg: PreprocessConfig, where: str, checked_map: bool) -> None:
+    """No empty split; at most ``cfg.max_off_map_share`` of the targets off the drivable area."""
+    if summary.samples == 0:
+        raise InputError(
+            f"{where}0 samples for {summary.scenario} {summary.split} ({summary.cases} cases, {summary.cars} cars, "
+            f"{summary.complete_cars} with complete tracks); expected at least one 'car' present in all "
+            f"{N_FRAMES} frames of a case"
+        )
+    share = summary.off_map / summary.samples
+    if checked_map and share > cfg.max_off_map_share:
+        raise InputError(
+            f"{where}{summary.scenario} {summary.split}: {share:.1%} of the targets ({summary.off_map} of "
+            f"{summary.samples}) lie off the map's drivable area, more than preprocess.max_off_map_share = "
+            f"{cfg.max_off_map_share:g}; are these tracks of another scenario or in another coordinate frame? "
+            "(raise preprocess.max_off_map_share to accept them)"
+        )
