@@ -42,6 +42,8 @@ preprocess:
   max_targets_per_case: 8   # train split; val split: one target per case, the complete car nearest the agents' centroid at t_c
   seed: 0                   # deterministic choice of train targets when a case has more than max_targets_per_case
                             # (smallest splitmix64 hash of (seed, case_id, track_id); see pipeline/data/samples.py)
+  max_off_map_share: 0.05   # a split fails when more of its targets lie off the map's drivable area (tracks of
+                            # another scenario?); a check only, not hashed into the samples
 
 train:
   # The paper's protocol (Sec. V), shared by every method: Adam, one pass per task, batch 8.

@@ -203,7 +203,8 @@ def test_any_straight_target_has_its_future_on_plus_y(tmp_path_factory, psi: flo
 def test_stage_end_to_end_with_real_map(tmp_path: Path) -> None:
     scenario = "DR_CHN_Roundabout_LN"
     raw = tmp_path / "raw"
-    cases = pl.concat([track(c, str(t), x0=1000.0 + 3 * t, y0=1000.0 + c, speed=6.0) for c in (1, 2) for t in (1, 2)])
+    # on LN's drivable area at t_c (the stage refuses splits whose targets lie off the map)
+    cases = pl.concat([track(c, str(t), x0=910.0 + 3 * t, y0=1003.0 + c, speed=6.0) for c in (1, 2) for t in (1, 2)])
     for split in ("train", "val"):
         write_tracks(cases, raw / split / f"{scenario}_{split}.csv")
     params = tmp_path / "params.yaml"

@@ -3,10 +3,15 @@
 Reads params ``data.raw_root``, ``data.maps_dir``, ``data.samples_dir`` and the ``preprocess``
 section. Input ``<raw_root>/<split>/<SCENARIO>_<split>.csv`` and ``<maps_dir>/<SCENARIO>.osm``;
 output ``<samples_dir>/<split>/<SCENARIO>.parquet`` (see :mod:`pipeline.data.samples`), written
-atomically. The map is rasterised once for both splits. Prints what was skipped on purpose.
+atomically: both splits of a run are renamed into place only when both succeeded, so a failure
+never leaves a scenario's train and val files from different runs. The map is rasterised once for
+both splits; track positions must lie within the map's area plus :data:`MAP_MARGIN_M`, and at most
+``preprocess.max_off_map_share`` of a split's targets off its drivable area. Prints what was
+skipped on purpose.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 from pathlib import Path
 from typing import Any, Optional
@@ -17,11 +22,15 @@ from rich.console import Console
 from pipeline.errors import clean_errors
 from pipeline.data.interaction import read_tracks
 from pipeline.data.maps import load_scenario_map
-from pipeline.params import get, load_params
+from pipeline.io import atomic_path
+from pipeline.params import check_data_section, get, load_params
 from pipeline.progress import progress_bar
 from pipeline.data.raster import N_CHANNELS, crop_patches, rasterise_map
 from pipeline.data.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
 from pipeline.tasks import task_by_scenario
+
+#: Track positions may lie this far (m) outside the map's lanelets (bounding box) before a file is refused.
+MAP_MARGIN_M = 200.0
 
 
 def preprocess_scenario(
@@ -33,21 +42,27 @@ def preprocess_scenario(
     cfg = PreprocessConfig.from_params(preprocess)
     world = rasterise_map(load_scenario_map(maps_dir, scenario), cfg.raster_resolution)
     patches = functools.partial(crop_patches, world, resolution=cfg.raster_resolution)
+    rows, cols = world.shape
+    bounds = (world.x0 - MAP_MARGIN_M, world.y0 - MAP_MARGIN_M,
+              world.x0 + cols * world.world_resolution + MAP_MARGIN_M, world.y0 + rows * world.world_resolution + MAP_MARGIN_M)
     summaries = []
-    for split in splits:
-        tracks = read_tracks(raw_root / split / f"{scenario}_{split}.csv", split=split)
-        n_cases = tracks["case_id"].n_unique()
-        with progress_bar(console=console, transient=True) as progress:
-            bar = progress.add_task(f"{scenario} {split}: cases", total=n_cases)
-            summary = write_samples(
-                tracks, samples_dir / split / f"{scenario}.parquet", scenario=scenario, split=split,
-                preprocess=preprocess, patches=patches, n_channels=N_CHANNELS,
-                on_cases=lambda k: progress.advance(bar, k),
-            )
-        del tracks
-        for line in summary.lines():
-            console.print(line, highlight=False, soft_wrap=True)
-        summaries.append(summary)
+    with contextlib.ExitStack() as outputs:  # every split renamed into place only if all succeed
+        for split in splits:
+            csv = raw_root / split / f"{scenario}_{split}.csv"
+            tracks = read_tracks(csv, split=split, bounds=bounds)
+            n_cases = tracks["case_id"].n_unique()
+            tmp = outputs.enter_context(atomic_path(samples_dir / split / f"{scenario}.parquet"))
+            with progress_bar(console=console, transient=True) as progress:
+                bar = progress.add_task(f"{scenario} {split}: cases", total=n_cases)
+                summary = write_samples(
+                    tracks, tmp, scenario=scenario, split=split,
+                    preprocess=preprocess, patches=patches, n_channels=N_CHANNELS,
+                    on_cases=lambda k: progress.advance(bar, k), drivable=world.contains_drivable, source=csv,
+                )
+            del tracks
+            for line in summary.lines():
+                console.print(line, highlight=False, soft_wrap=True)
+            summaries.append(summary)
     return summaries
 
 
@@ -59,6 +74,8 @@ def main(
 ) -> None:
     """Turn one scenario's INTERACTION tracks and map into Parquet samples."""
     p = load_params(params)
+    check_data_section(p, str(params))
+    PreprocessConfig.from_params(get(p, "preprocess", str(params)), str(params))
     task_by_scenario(scenario)
     if split is not None and split not in SPLITS:
         raise ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
