@@ -77,6 +77,8 @@ import polars as pl
 from scipy.spatial import cKDTree
 
 from pipeline.data.interaction import N_FRAMES
+from pipeline.errors import clip
+from pipeline.params import ParamsError, number
 from pipeline.sim.routes import DS, RoadNetwork, Route, build_network, speed_cap
 
 DT = 0.1  #: simulation step (s), the INTERACTION frame interval
@@ -112,14 +114,51 @@ class SimConfig:
     windows_per_world: int = 16  #: cases aimed at per world when choosing the number of worlds
 
     @classmethod
-    def from_params(cls, section: dict[str, Any]) -> SimConfig:
-        """Config from the ``simulate`` params section (keys named like the fields; others ignored)."""
+    def from_params(cls, section: dict[str, Any], source: str = "params.yaml") -> SimConfig:
+        """Config from the ``simulate`` params section (keys named like the fields; the stage's own keys
+        are not read here). Each value is checked against :data:`_RANGES`; :class:`ParamsError` names it."""
         kw: dict[str, Any] = {}
         for f in fields(cls):
-            if f.name in section:
-                value = section[f.name]
-                kw[f.name] = tuple(float(x) for x in value) if isinstance(value, list) else value
+            if f.name not in section:
+                continue
+            value, key = section[f.name], f"simulate.{f.name}"
+            low, high, low_open = _RANGES[f.name]
+            if isinstance(f.default, tuple):
+                if not isinstance(value, (list, tuple)) or len(value) != 2:
+                    raise ParamsError(f"{source}: {key} is {clip(value)}; expected a pair [low, high]")
+                pair = tuple(number(v, key, low=low, high=high, low_open=low_open, source=source) for v in value)
+                if f.name != "desired_speed_factor" and pair[0] > pair[1]:
+                    raise ParamsError(f"{source}: {key} is {clip(value)}; expected [low, high] with low <= high")
+                kw[f.name] = pair
+            else:
+                integer = isinstance(f.default, int)
+                kw[f.name] = number(value, key, integer=integer, low=low, high=high, low_open=low_open, source=source)
         return cls(**kw)
+
+
+#: Field -> (low, high, low excluded) of :class:`SimConfig` values (pairs: each element).
+_RANGES: dict[str, tuple[float, float, bool]] = {
+    "arrival_rate": (0.0, 100.0, True),
+    "warmup_s": (0.0, 3600.0, False),
+    "lookahead": (0.0, 1000.0, True),
+    "merge_zone": (0.0, 1000.0, False),
+    "accept_gap": (0.0, 60.0, False),
+    "max_lateral_accel": (0.0, 20.0, True),
+    "comfortable_decel": (0.0, 20.0, True),
+    "max_decel": (0.0, 20.0, True),
+    "max_accel": (0.0, 20.0, True),
+    "time_headway": (0.0, 10.0, True),
+    "min_gap": (0.0, 50.0, True),
+    "desired_speed_factor": (0.0, 2.0, False),
+    "length": (0.0, 30.0, True),
+    "width": (0.0, 6.0, True),
+    "lateral_amplitude": (0.0, 5.0, False),
+    "stop_dwell": (0.0, 60.0, False),
+    "max_vehicles": (1, 100_000, False),
+    "hard_zone": (0.0, 100.0, False),
+    "max_worlds": (1, 4096, False),
+    "windows_per_world": (1, 100_000, False),
+}
 
 
 def split_rng(seed: int, scenario: str, split: str) -> np.random.Generator:
