@@ -12,7 +12,7 @@ import torch
 from pipeline.data.loader import BATCH_KEYS, SampleFileError, batch_shapes, iterate_batches, load_samples
 from pipeline.data.samples import META_SCHEMA_VERSION, PreprocessConfig, write_samples
 
-PRE = {"raster_resolution": 1.0, "max_agents": 3, "max_targets_per_case": 8, "seed": 0}
+PRE = {"raster_resolution": 2.0, "max_agents": 3, "max_targets_per_case": 8, "seed": 0}
 C = 2
 
 

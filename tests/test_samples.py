@@ -30,7 +30,7 @@ from pipeline.data.samples import (
 from pipeline.data.raster import N_CHANNELS
 from pipeline.stages import preprocess
 
-PRE = {"raster_resolution": 1.0, "max_agents": 4, "max_targets_per_case": 8, "seed": 0}
+PRE = {"raster_resolution": 2.0, "max_agents": 4, "max_targets_per_case": 8, "seed": 0}
 C = 3
 
 
@@ -97,7 +97,7 @@ def test_straight_target_east_label_and_speed(tmp_path: Path) -> None:
     np.testing.assert_allclose(a[0, :, 1], 10.0 * 0.1 * np.arange(-9, 1), atol=1e-4)  # y: approaching origin
     np.testing.assert_allclose(a[0, -1], [0, 0, 0, 10, 0, 1, 4.5, 1.8, 1], atol=1e-5)
     raster = np.frombuffer(rows["raster"][0], dtype=np.uint8)  # fixed-size binary, row-major [C, H, W]
-    assert raster.size == C * 87 * 46 and (raster == 109).all()  # cropped at the t_c origin
+    assert raster.size == C * 44 * 23 and (raster == 109).all()  # cropped at the t_c origin
 
 
 def test_north_east_target_future_along_plus_y(tmp_path: Path) -> None:
@@ -160,7 +160,7 @@ def test_val_one_target_closest_to_centroid(tmp_path: Path) -> None:
 def test_parquet_schema_and_metadata(tmp_path: Path) -> None:
     _, _, path = build(tmp_path, track(1, "1"))
     pf = pq.ParquetFile(path)
-    shapes = Shapes(A=4, T=10, F=9, C=C, H=87, W=46)
+    shapes = Shapes(A=4, T=10, F=9, C=C, H=44, W=23)
     assert pf.schema_arrow.remove_metadata().equals(arrow_schema(shapes))
     meta = pf.schema_arrow.metadata
     assert meta[b"h2c.schema_version"] == SCHEMA_VERSION.encode()

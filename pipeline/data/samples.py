@@ -98,6 +98,7 @@ CHECK_ONLY_KEYS: tuple[str, ...] = ("max_off_map_share",)
 #: Default largest share of a split's targets allowed off the map's drivable area.
 DEFAULT_MAX_OFF_MAP_SHARE = 0.05
 MIN_RESOLUTION = 0.1  # m per pixel (870 x 460 pixels per channel)
+MAX_RESOLUTION = 23.0  # m per pixel (2 columns)
 MAX_AGENTS = 1000
 _BULK_COLUMNS = ("agents", "agents_valid", "future", "raster")
 
@@ -139,13 +140,13 @@ class PreprocessConfig:
             if key not in section:
                 raise ParamsError(f"{source}: missing key 'preprocess.{key}'")
         res = number(section["raster_resolution"], "'preprocess.raster_resolution'", low=MIN_RESOLUTION,
-                     high=1.0, source=source)
-        spans = (LATERAL_EXTENT[1] - LATERAL_EXTENT[0], LONGITUDINAL_EXTENT[1] - LONGITUDINAL_EXTENT[0])
-        if any(abs(span / res - round(span / res)) > 1e-6 for span in spans):
+                     high=MAX_RESOLUTION, source=source)
+        lateral = LATERAL_EXTENT[1] - LATERAL_EXTENT[0]
+        if abs(lateral / res - round(lateral / res)) > 1e-6:
             raise ParamsError(
                 f"{source}: 'preprocess.raster_resolution' is {clip(section['raster_resolution'])}; expected a "
-                f"resolution that divides the raster extent ({spans[0]:g} m x {spans[1]:g} m) into whole pixels, "
-                "i.e. 1/k m: 1.0, 0.5, 0.25, 0.2, ..."
+                f"resolution that divides the lateral raster extent ({lateral:g} m, centred on the target) into whole "
+                "pixels: 2.0, 1.0, 0.5, 0.25, ... (46 m / k)"
             )
         return cls(
             raster_resolution=res,
