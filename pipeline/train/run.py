@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import difflib
+import math
 import os
 import platform
 import subprocess
@@ -57,10 +58,10 @@ from torch import Tensor, nn
 
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
 from pipeline.train import metrics
-from pipeline.errors import InputError
+from pipeline.errors import InputError, cut
 from pipeline.io import atomic_path, write_json
 from pipeline.train.learners import MEMORY_FREE, METHODS, SETTINGS, make_learner
-from pipeline.data.loader import load_samples
+from pipeline.data.loader import SampleFileError, load_samples
 from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, get
 from pipeline.progress import progress_bar
@@ -76,6 +77,7 @@ RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
 #: Matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`.
 MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
 CHECKPOINT = "checkpoint.pt"
+_CHECKPOINT_KEYS = ("identity", "units", "learner", "torch_rng", "cuda_rng", "R", "wall_time_s", "composition")
 #: Model weights after row k (1-based) is filled: ``snapshots/model_T<k>.pt`` (state dict, weights_only loadable).
 SNAPSHOT_DIR = "snapshots"
 
@@ -162,6 +164,7 @@ class TaskData:
     task: Task
     train: Batch
     test: Batch
+    sources: tuple[dict[str, Any], ...] = ()  # fingerprints of the sample files read (pipeline.data.loader.fingerprint)
 
 
 def check_method(method: str, buffer_size: int) -> None:
@@ -191,12 +194,24 @@ def load_stream(samples_dir: Path, n_tasks: int) -> list[TaskData]:
     if not 1 <= n_tasks <= len(TASKS):
         raise ValueError(f"number of tasks must be in 1..{len(TASKS)}, got {n_tasks}")
     stream = []
+    first = None  # (path, shapes) of the first file: every task's samples must have the same shapes
     for task in TASKS[:n_tasks]:
-        splits = {}
+        splits, sources = {}, []
         for split in ("train", "val"):
-            splits[split] = load_samples(Path(samples_dir) / split / f"{task.scenario}.parquet").tensors
+            path = Path(samples_dir) / split / f"{task.scenario}.parquet"
+            loaded = load_samples(path, scenario=task.scenario, split=split)
+            if first is None:
+                first = (path, loaded.shapes)
+            elif loaded.shapes != first[1]:
+                raise SampleFileError(
+                    f"{path}: shapes {loaded.shapes.to_json()} differ from {first[0]}'s {first[1].to_json()} "
+                    "(preprocessed with other preprocess params?); re-run `dvc repro preprocess` for every scenario"
+                )
+            splits[split] = loaded.tensors
+            sources.extend(loaded.sources)
         stream.append(
-            TaskData(task, with_sample_ids(splits["train"], task.index), with_sample_ids(splits["val"], task.index, TEST_OFFSET))
+            TaskData(task, with_sample_ids(splits["train"], task.index), with_sample_ids(splits["val"], task.index, TEST_OFFSET),
+                     tuple(sources))
         )
     return stream
 
@@ -290,6 +305,32 @@ def _matrix_json(matrix: Tensor) -> list[list[float | None]]:
     return [[_number(v) for v in row] for row in matrix.tolist()]
 
 
+class NonFiniteError(ValueError):
+    """A NaN/inf loss or metric: the run stops (naming task, step and samples) instead of writing it."""
+
+
+def _ids_text(ids: Tensor, limit: int = 8) -> str:
+    values = [int(v) for v in ids.reshape(-1)[:limit].tolist()]
+    more = f" and {ids.numel() - limit} more" if ids.numel() > limit else ""
+    return ", ".join(map(str, values)) + more
+
+
+def _non_finite_samples(model: nn.Module, test: Batch, eval_batch: int, device: torch.device) -> Tensor:
+    """Sample ids of ``test`` whose predicted endpoints or FDE are not finite (error path only)."""
+    found = []
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for s in range(0, batch_size(test), eval_batch):
+                batch = {k: v[s : s + eval_batch].to(device) for k, v in test.items()}
+                err = metrics.fde(metrics.decode_endpoints(model(batch)), batch["target"])
+                found.append(batch["sample_id"][~torch.isfinite(err)].cpu())
+    finally:
+        model.train(was_training)
+    return torch.cat(found) if found else torch.zeros(0, dtype=torch.long)
+
+
 class Run:
     """A run of ``method`` with ``seed`` and ``buffer_size`` over ``stream``, written to ``out_dir``.
 
@@ -335,6 +376,8 @@ class Run:
             "buffer_size": buffer_size,
             "train": asdict(cfg),
             "params": self.params,
+            # what the run reads, per task: each sample file's producing params hash, size and content digest
+            "data": [[dict(src) for src in t.sources] for t in stream],
         }
 
     # -- state ----------------------------------------------------------------------------------
@@ -372,9 +415,10 @@ class Run:
         path = self.out_dir / CHECKPOINT
         if not path.is_file():
             return 0
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        if state["identity"] != self.identity:
-            keys = sorted(k for k in self.identity if state["identity"].get(k) != self.identity[k])
+        state = self._load_checkpoint(path)
+        self._check_data(path, state["identity"], state["units"])
+        if {k: v for k, v in state["identity"].items() if k != "data"} != {k: v for k, v in self.identity.items() if k != "data"}:
+            keys = sorted(k for k in self.identity if k != "data" and state["identity"].get(k) != self.identity[k])
             raise StaleCheckpointError(
                 f"{path}: checkpoint of a different run configuration (differs in: {', '.join(keys)}); "
                 "remove the run directory or choose another --out"
@@ -382,7 +426,13 @@ class Run:
         rows = state["units"]
         if rows != [u.row for u in self.units[: len(rows)]]:
             raise InputError(f"{path}: checkpoint covers tasks {rows}, not a prefix of this run's {self.n} tasks")
-        learner.load_state_dict(_to_device(state["learner"], self.device))
+        try:
+            learner.load_state_dict(_to_device(state["learner"], self.device))
+        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
+            raise InputError(
+                f"{path}: checkpoint does not fit this run's learner ({cut(' '.join(str(exc).split()), 120)}); "
+                f"remove the run directory {self.out_dir} to start over"
+            ) from None
         torch.set_rng_state(state["torch_rng"])
         if state["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -391,6 +441,54 @@ class Run:
                 self.R[name][row, : row + 1] = old[row, : row + 1]
         self.wall, self.composition = list(state["wall_time_s"]), list(state["composition"])
         return len(rows)
+
+    def _load_checkpoint(self, path: Path) -> dict[str, Any]:
+        """``torch.load`` with ``weights_only=True`` (tensors and plain data only: a crafted pickle
+        cannot run code). A file that does not load, or is not a checkpoint of a run, is moved aside
+        to ``checkpoint.pt.corrupt`` and reported; rerunning then starts the run over."""
+        reason = None
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except OSError:
+            raise
+        except Exception as exc:  # noqa: BLE001 (torch/pickle/zip raise many types for a bad file)
+            reason = f"unreadable: truncated, corrupt or holding objects other than tensors and plain data: {type(exc).__name__}: {cut(' '.join(str(exc).split()), 100)}"
+        else:
+            missing = [k for k in _CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+            if missing or not isinstance(state.get("identity"), dict):
+                reason = f"not a run checkpoint (missing {', '.join(missing) or 'identity'})"
+        if reason is None:
+            return state
+        aside = path.with_name(path.name + ".corrupt")
+        os.replace(path, aside)
+        raise InputError(
+            f"{path}: {reason}; moved it to {aside.name}. Rerun the same command to start this run over from "
+            f"task 1, or remove the run directory {self.out_dir}"
+        )
+
+    def _check_data(self, path: Path, identity: dict[str, Any], rows: Any) -> None:
+        """The sample files of the tasks the checkpoint has trained or evaluated (tasks 1..max row + 1)
+        must be those it read: same params hash, size and content digest. A mismatch is a
+        :class:`StaleCheckpointError` naming the file (``--restart-stale`` starts over)."""
+        old, new = identity.get("data"), self.identity["data"]
+        how = f"remove the run directory {self.out_dir} to start over (or choose another --out)"
+        if not isinstance(old, list) or not all(isinstance(t, list) for t in old):
+            raise StaleCheckpointError(
+                f"{path}: checkpoint does not record the sample files it was trained on (written by an older "
+                f"version); resuming could mix data sets: {how}"
+            )
+        used = max((r for r in rows if isinstance(r, int)), default=-1) + 1 if isinstance(rows, list) else len(old)
+        keys = ("params_hash", "bytes", "digest")
+        for i in range(min(used, len(new))):
+            before = old[i] if i < len(old) else []
+            for j, src in enumerate(new[i]):
+                prev = before[j] if j < len(before) and isinstance(before[j], dict) else None
+                what = [k for k in keys if prev is None or prev.get(k) != src.get(k)]
+                if what:
+                    raise StaleCheckpointError(
+                        f"{path}: sample file {src['path']} changed since the checkpoint was written "
+                        f"(different {', '.join(what)}); resuming would mix data sets: {how}"
+                    )
 
     # -- the loop -------------------------------------------------------------------------------
     def execute(self) -> dict[str, Any]:
@@ -435,16 +533,33 @@ class Run:
         bar = progress.add_task(f"{self.method} {unit.label}", total=steps)
         generator = torch.Generator().manual_seed(unit.shuffle_seed)
         learner.model.train()
+        step = 0
         for _ in range(self.cfg.epochs_per_task):
             order = torch.randperm(n, generator=generator).to(self.device)
             for s in range(0, n, bs):
-                learner.observe(select(data, order[s : s + bs]))
+                batch = select(data, order[s : s + bs])
+                loss = learner.observe(batch)
+                step += 1
+                if not math.isfinite(float(loss)):
+                    raise NonFiniteError(
+                        f"{self.method} {unit.label}: non-finite loss {float(loss)} at step {step} of {steps} "
+                        f"(sample ids {_ids_text(batch['sample_id'])}); the run stops, its last checkpoint is kept. "
+                        "Check those samples for implausible values, or lower train.lr"
+                    )
                 progress.advance(bar)
 
     def _evaluate(self, model: nn.Module, row: int) -> None:
         """Row ``row`` of the R matrices: the model on the test sets of tasks 1..row+1."""
         for i in range(row + 1):
             result = metrics.evaluate(model, self.stream[i].test, batch_size=self.cfg.eval_batch_size, device=self.device)
+            bad = [key for key in MATRICES.values() if not math.isfinite(float(result[key]))]
+            if bad:
+                ids = _non_finite_samples(model, self.stream[i].test, self.cfg.eval_batch_size, self.device)
+                raise NonFiniteError(
+                    f"{self.method} after T{row + 1} {self.stream[row].task.short}: non-finite "
+                    f"{', '.join(bad)} on the test set of T{i + 1} {self.stream[i].task.short} (sample ids "
+                    f"{_ids_text(ids) if len(ids) else 'none found'}); the run stops, its last checkpoint is kept"
+                )
             for name, key in MATRICES.items():
                 self.R[name][row, i] = float(result[key])
 
