@@ -10,12 +10,13 @@ import shutil
 from pathlib import Path
 from typing import Any, Optional
 
+import torch
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import clean_errors
-from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
+from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters, resolve_device
 from pipeline.params import ParamsError, get, load_params
 from pipeline.train.run import (
     CHECKPOINT,
@@ -28,6 +29,22 @@ from pipeline.train.run import (
     load_stream,
 )
 from pipeline.tasks import TASKS
+
+
+def _check_device(name: str) -> None:
+    """``train.device`` must name a device this torch can use (a CPU-only torch has no CUDA)."""
+    try:
+        device = resolve_device(name)
+    except (RuntimeError, ValueError, TypeError):
+        raise ParamsError(f"params.yaml: train.device {name!r} is not a device (auto, cpu, cuda[:i])") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise ParamsError(f"params.yaml: train.device is {name!r} but {why} (torch {torch.__version__}); "
+                              "use 'auto' or 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ParamsError(f"params.yaml: train.device is {name!r} but only {torch.cuda.device_count()} CUDA "
+                              f"device(s) are visible (cuda:0..cuda:{torch.cuda.device_count() - 1})")
 
 
 def _snapshot_rows(params: dict[str, Any]) -> tuple[int, ...]:
@@ -43,7 +60,7 @@ def _snapshot_rows(params: dict[str, Any]) -> tuple[int, ...]:
 def main(
     params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
     method: str = typer.Option(..., "--method", help="vanilla, er, der, derpp, gss, agem, h2c, h2c_sp_only, h2c_cp_only or joint."),
-    seed: int = typer.Option(..., "--seed", help="Seed of model initialisation, task order and replay draws."),
+    seed: int = typer.Option(..., "--seed", min=0, help="Seed of model initialisation, task order and replay draws."),
     buffer_size: int = typer.Option(..., "--buffer-size", help="Total memory of the method (ignored by vanilla/joint)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
     tasks: Optional[int] = typer.Option(None, "--tasks", help=f"Run only the first N tasks (default: all {len(TASKS)})."),
@@ -60,6 +77,7 @@ def main(
     check_method(method, buffer_size)
     p = load_params(params)
     cfg = TrainConfig.from_params(p, method)
+    _check_device(cfg.device)
     model_cfg = ModelConfig.from_params(p)
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]
