@@ -1,5 +1,6 @@
-# Pipeline: simulate (default data) -> preprocess (Parquet samples with map rasters).
-# One stage per scenario (foreach over params.yaml `scenarios`); each declares exactly the params it reads.
+# Pipeline: simulate (default data) -> preprocess (Parquet samples with map rasters) -> reference and train
+# (one stage per run: method x buffer x seed, from params.yaml `sweep`) -> aggregate (reports/).
+# Every stage declares exactly the params it reads: a run depends on its own method's entry `methods.<m>`.
 stages:
   simulate:
     foreach: ${scenarios}
@@ -41,3 +42,186 @@ stages:
       outs:
         - ${data.samples_dir}/train/${item}.parquet
         - ${data.samples_dir}/val/${item}.parquet
+
+  reference:
+    cmd: python -m pipeline.stages.reference --out ${train.runs_dir}/reference/metrics.json
+    deps:
+      - pipeline/train/reference.py
+      - pipeline/train/metrics.py
+      - pipeline/data/loader.py
+      - pipeline/stages/reference.py
+      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
+      - ${data.samples_dir}/val/DR_USA_Roundabout_FT.parquet
+      - ${data.samples_dir}/val/DR_CHN_Roundabout_LN.parquet
+      - ${data.samples_dir}/val/DR_CHN_Merging_ZS2.parquet
+      - ${data.samples_dir}/val/DR_DEU_Roundabout_OF.parquet
+      - ${data.samples_dir}/val/DR_USA_Intersection_EP0.parquet
+      - ${data.samples_dir}/val/DR_USA_Intersection_GL.parquet
+      - ${data.samples_dir}/val/DR_CHN_Merging_ZS0.parquet
+      - ${data.samples_dir}/train/DR_USA_Intersection_MA.parquet
+      - ${data.samples_dir}/train/DR_USA_Roundabout_FT.parquet
+      - ${data.samples_dir}/train/DR_CHN_Roundabout_LN.parquet
+      - ${data.samples_dir}/train/DR_CHN_Merging_ZS2.parquet
+      - ${data.samples_dir}/train/DR_DEU_Roundabout_OF.parquet
+      - ${data.samples_dir}/train/DR_USA_Intersection_EP0.parquet
+      - ${data.samples_dir}/train/DR_USA_Intersection_GL.parquet
+      - ${data.samples_dir}/train/DR_CHN_Merging_ZS0.parquet
+    params:
+      - data.samples_dir
+    metrics:
+      - ${train.runs_dir}/reference/metrics.json:
+          cache: false
+
+  # Replay methods at every buffer size (Tables II-IV, Figs. 5, 7, 8).
+  train:
+    matrix:
+      method: ${sweep.methods}
+      buffer: ${sweep.buffer_sizes}
+      seed: ${sweep.seeds}
+    cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size ${item.buffer} --seed ${item.seed} --restart-stale
+    deps: &train_deps
+      - h2c
+      - pipeline/train/model.py
+      - pipeline/train/metrics.py
+      - pipeline/train/run.py
+      - pipeline/train/learners
+      - pipeline/data/loader.py
+      - pipeline/stages/train.py
+      - ${data.samples_dir}/train/DR_USA_Intersection_MA.parquet
+      - ${data.samples_dir}/train/DR_USA_Roundabout_FT.parquet
+      - ${data.samples_dir}/train/DR_CHN_Roundabout_LN.parquet
+      - ${data.samples_dir}/train/DR_CHN_Merging_ZS2.parquet
+      - ${data.samples_dir}/train/DR_DEU_Roundabout_OF.parquet
+      - ${data.samples_dir}/train/DR_USA_Intersection_EP0.parquet
+      - ${data.samples_dir}/train/DR_USA_Intersection_GL.parquet
+      - ${data.samples_dir}/train/DR_CHN_Merging_ZS0.parquet
+      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
+      - ${data.samples_dir}/val/DR_USA_Roundabout_FT.parquet
+      - ${data.samples_dir}/val/DR_CHN_Roundabout_LN.parquet
+      - ${data.samples_dir}/val/DR_CHN_Merging_ZS2.parquet
+      - ${data.samples_dir}/val/DR_DEU_Roundabout_OF.parquet
+      - ${data.samples_dir}/val/DR_USA_Intersection_EP0.parquet
+      - ${data.samples_dir}/val/DR_USA_Intersection_GL.parquet
+      - ${data.samples_dir}/val/DR_CHN_Merging_ZS0.parquet
+    params:
+      - data.samples_dir
+      - model
+      - train
+      - methods.${item.method}
+    metrics:
+      - ${train.runs_dir}/${item.method}/bs${item.buffer}/seed${item.seed}/metrics.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs${item.buffer}/seed${item.seed}/buffer.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs${item.buffer}/seed${item.seed}/run.json:
+          cache: false
+    outs:
+      - ${train.runs_dir}/${item.method}/bs${item.buffer}/seed${item.seed}/snapshots
+
+  # Extra rows of the tables (below a rule), at the main buffer size.
+  train-extra:
+    matrix:
+      method: ${sweep.extra_methods}
+      seed: ${sweep.seeds}
+    cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size ${sweep.main_buffer} --seed ${item.seed} --restart-stale
+    deps: *train_deps
+    params:
+      - data.samples_dir
+      - model
+      - train
+      - sweep.main_buffer
+      - methods.${item.method}
+    metrics:
+      - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/metrics.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/buffer.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/run.json:
+          cache: false
+    outs:
+      - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/snapshots
+
+  # Vanilla (fine-tuning, the lower bound) and Joint (the upper bound): no memory, once per seed.
+  train-nomem:
+    matrix:
+      method: [vanilla, joint]
+      seed: ${sweep.seeds}
+    cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size 0 --seed ${item.seed} --restart-stale
+    deps: *train_deps
+    params:
+      - data.samples_dir
+      - model
+      - train
+      - methods.${item.method}
+    metrics:
+      - ${train.runs_dir}/${item.method}/bs0/seed${item.seed}/metrics.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs0/seed${item.seed}/buffer.json:
+          cache: false
+      - ${train.runs_dir}/${item.method}/bs0/seed${item.seed}/run.json:
+          cache: false
+    outs:
+      - ${train.runs_dir}/${item.method}/bs0/seed${item.seed}/snapshots
+
+  # Tables, figures and reports/README.md from the runs that params.yaml `sweep` lists.
+  aggregate:
+    cmd: python -m pipeline.stages.aggregate
+    deps:
+      - pipeline/report
+      - pipeline/train/model.py
+      - pipeline/stages/aggregate.py
+      - data/paper_results.json
+      - ${data.maps_dir}/DR_USA_Intersection_MA.osm
+      - ${train.runs_dir}
+      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
+    params:
+      - sweep
+      - report
+      - data.samples_dir
+      - data.maps_dir
+      - train.runs_dir
+      - train.snapshots
+      - model
+    metrics:
+      - reports/metrics.json:
+          cache: false
+    plots:
+      - reports/plots:
+          cache: false
+      - reports/figures:
+          cache: false
+    outs:
+      - reports/runs.csv:
+          cache: false
+      - reports/README.md:
+          cache: false
+
+# `dvc plots show` / `dvc plots diff`: tidy CSVs of reports/plots (one column per method).
+plots:
+  - Per-task FDE after all tasks (m, mean over seeds; Fig. 7):
+      template: linear
+      x: task_index
+      y:
+        reports/plots/per_task_fde.csv: ${sweep.methods}
+        reports/plots/per_task_fde_baselines.csv: [vanilla, joint, cv]
+  - Per-task MR after all tasks (%, mean over seeds; Fig. 7):
+      template: linear
+      x: task_index
+      y:
+        reports/plots/per_task_mr.csv: ${sweep.methods}
+        reports/plots/per_task_mr_baselines.csv: [vanilla, joint, cv]
+  - Group IV MR-BWT by buffer size (%, mean over seeds; Fig. 8):
+      template: linear
+      x: buffer_size
+      y:
+        reports/plots/bwt_by_buffer_mr.csv: ${sweep.methods}
+  - Group IV FDE-BWT by buffer size (m, mean over seeds; Table IV):
+      template: linear
+      x: buffer_size
+      y:
+        reports/plots/bwt_by_buffer_fde.csv: ${sweep.methods}
+  - Memory slots holding T1 samples after each task (main buffer, mean over seeds):
+      template: linear
+      x: after_task
+      y:
+        reports/plots/memory_t1_slots.csv: ${sweep.methods}

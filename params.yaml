@@ -88,3 +88,11 @@ model:
   depth: 3           # stride-2 levels of the U-Net
   agent_hidden: 64   # agent encoder / context width
   groups: 4          # GroupNorm groups (must divide channels); no BatchNorm (torch.func per-sample grads)
+
+report:
+  confidence: 0.95          # paired t interval over seeds: the best of a column is marked beyond seed noise when
+                            # the interval of (runner-up - best) excludes 0
+  case_study:               # Fig. 6: one test case of this task, after learning 1, 4 and 8 tasks (train.snapshots)
+    task: MA
+    row: 0                  # row of the task's val samples file
+    methods: [vanilla, h2c] # at sweep.main_buffer (vanilla: no memory), seed sweep.seeds[0]

@@ -1,0 +1,208 @@
+"""The runs a report needs, read from their run directories into one tidy table.
+
+:class:`Sweep` is params.yaml ``sweep`` (plus ``train.runs_dir``): it lists every expected run
+(method, buffer size, seed) — the report never globs run directories, so a missing run is a named
+error with the command that makes it. :func:`load_results` reads each run's ``metrics.json`` and
+``buffer.json`` and the reference predictors' metrics into :class:`Results`:
+
+* ``values``: polars DataFrame, one row per (method, buffer, seed, group, metric) with ``value``
+  (FDE in m, MR in %; metric ``fde_avg``, ``fde_bwt``, ``mr_avg``, ``mr_bwt``, ``mr_2m_avg``,
+  ``mr_2m_bwt``); Joint has no BWT (no row); reference predictors are methods ``cv``/``ctra`` with
+  buffer 0, seed -1 and BWT 0 (they do not learn);
+* ``matrices``: (method, buffer, seed) -> {"R_FDE", "R_MR", "R_MR2m"} numpy ``[n, n]`` (NaN where not
+  evaluated; MR as fractions);
+* ``composition``: polars DataFrame (method, buffer, seed, after, task, slots).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from pipeline.errors import InputError
+from pipeline.params import ParamsError, get
+from pipeline.tasks import GROUPS, TASKS
+from pipeline.train.learners import SETTINGS
+
+#: Methods without memory: one run per seed, run directory ``bs0``.
+MEMORY_FREE_RUNS: tuple[str, ...] = ("vanilla", "joint")
+#: Names in tables and figures.
+LABELS: dict[str, str] = {
+    "vanilla": "Vanilla", "er": "ER", "der": "DER", "derpp": "DER++", "gss": "GSS", "agem": "A-GEM", "h2c": "H2C",
+    "h2c_sp_only": "H2C (M_sp only)", "h2c_cp_only": "H2C (M_cp only)", "joint": "Joint", "cv": "CV", "ctra": "CTRA",
+}
+METRICS: tuple[str, ...] = ("fde_avg", "fde_bwt", "mr_avg", "mr_bwt", "mr_2m_avg", "mr_2m_bwt")
+REFERENCE_FILE = Path("reference") / "metrics.json"
+
+
+class MissingRunError(InputError):
+    """An expected run directory is missing or incomplete."""
+
+
+@dataclass(frozen=True)
+class RunKey:
+    method: str
+    buffer: int
+    seed: int
+
+    @property
+    def stage(self) -> str:
+        """The DVC stage that makes this run (dvc.yaml's matrix names)."""
+        if self.method in MEMORY_FREE_RUNS:
+            return f"train-nomem@{self.method}-{self.seed}"
+        return f"train@{self.method}-{self.buffer}-{self.seed}"
+
+    def describe(self) -> str:
+        return f"method {self.method}, seed {self.seed}, buffer {self.buffer}"
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """params.yaml ``sweep``: which runs exist and which rows each table has."""
+
+    seeds: tuple[int, ...]
+    main_buffer: int
+    methods: tuple[str, ...]
+    buffer_sizes: tuple[int, ...]
+    extra_methods: tuple[str, ...]
+    runs_dir: Path
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> Sweep:
+        section = get(params, "sweep")
+        known = ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods")
+        unknown = sorted(set(section) - set(known))
+        if unknown:
+            raise ParamsError(f"params.yaml: unknown key(s) sweep.{', sweep.'.join(unknown)}; known: {', '.join(known)}")
+        seeds = tuple(get(params, "sweep.seeds"))
+        sizes = tuple(get(params, "sweep.buffer_sizes"))
+        main = get(params, "sweep.main_buffer")
+        for name, values in (("seeds", seeds), ("buffer_sizes", sizes)):
+            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
+                raise ParamsError(f"params.yaml: sweep.{name} must be a non-empty list of non-negative integers, got {list(values)!r}")
+            if len(set(values)) != len(values):
+                raise ParamsError(f"params.yaml: sweep.{name} lists a value twice: {list(values)!r}")
+        if main not in sizes:
+            raise ParamsError(f"params.yaml: sweep.main_buffer ({main!r}) must be one of sweep.buffer_sizes {list(sizes)}")
+        methods, extra = tuple(get(params, "sweep.methods")), tuple(get(params, "sweep.extra_methods") or ())
+        for name, values in (("methods", methods), ("extra_methods", extra)):
+            for m in values:
+                if m not in SETTINGS or m in MEMORY_FREE_RUNS:
+                    replay = [k for k in SETTINGS if k not in MEMORY_FREE_RUNS]
+                    raise ParamsError(
+                        f"params.yaml: sweep.{name}: {m!r} is not a replay method (one of {', '.join(replay)}; "
+                        "vanilla and joint always run)"
+                    )
+        if set(methods) & set(extra):
+            raise ParamsError(f"params.yaml: sweep.methods and sweep.extra_methods share {sorted(set(methods) & set(extra))}")
+        return cls(seeds, main, methods, sizes, extra, Path(get(params, "train.runs_dir")))
+
+    @property
+    def table_methods(self) -> tuple[str, ...]:
+        """Rows of Tables II-III above the rule, in order: Vanilla, the replay methods, Joint."""
+        return ("vanilla", *self.methods, "joint")
+
+    def buffer_of(self, method: str) -> int:
+        return 0 if method in MEMORY_FREE_RUNS else self.main_buffer
+
+    def runs(self) -> list[RunKey]:
+        """Every run the reports need, in a stable order."""
+        keys = [RunKey(m, 0, s) for m in MEMORY_FREE_RUNS for s in self.seeds]
+        keys += [RunKey(m, b, s) for m in self.methods for b in self.buffer_sizes for s in self.seeds]
+        keys += [RunKey(m, self.main_buffer, s) for m in self.extra_methods for s in self.seeds]
+        return keys
+
+    def run_dir(self, key: RunKey) -> Path:
+        return self.runs_dir / key.method / f"bs{key.buffer}" / f"seed{key.seed}"
+
+
+@dataclass
+class Results:
+    sweep: Sweep
+    values: pl.DataFrame
+    matrices: dict[RunKey, dict[str, np.ndarray]] = field(default_factory=dict)
+    composition: pl.DataFrame | None = None
+    reference: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    train_samples: dict[str, int] = field(default_factory=dict)
+
+
+def _read_json(path: Path, key: RunKey | None) -> dict[str, Any]:
+    how = f"; make it with `dvc repro {key.stage}`" if key else "; make it with `dvc repro reference`"
+    if not path.is_file():
+        what = f"missing run ({key.describe()})" if key else "missing reference predictors' metrics"
+        raise MissingRunError(f"{path}: {what}{how}")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MissingRunError(f"{path}: not valid JSON ({str(exc)[:60]}){how}") from None
+
+
+def _matrix(data: dict[str, Any], name: str, path: Path) -> np.ndarray:
+    rows = data.get(name)
+    n = len(TASKS)
+    if not isinstance(rows, list) or len(rows) != n or any(not isinstance(r, list) or len(r) != n for r in rows):
+        raise MissingRunError(f"{path}: {name} must be a {n} x {n} matrix")
+    return np.array([[np.nan if v is None else float(v) for v in r] for r in rows])
+
+
+def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str, dict[str, float | None]], list[dict]]:
+    """R matrices, group summaries and buffer composition of one complete run (error if incomplete)."""
+    path = sweep.run_dir(key) / "metrics.json"
+    data = _read_json(path, key)
+    for name, expected in (("method", key.method), ("seed", key.seed)):
+        if data.get(name) != expected:
+            raise MissingRunError(f"{path}: holds {name} {data.get(name)!r}, expected {expected!r} ({key.describe()})")
+    missing = sorted(set(GROUPS) - set(data.get("groups", {})))
+    if missing:
+        done = len(data.get("rows_done", []))
+        raise MissingRunError(
+            f"{path}: incomplete run ({key.describe()}): {done} of {len(TASKS)} tasks done, groups {', '.join(missing)} "
+            f"missing; finish it with `dvc repro {key.stage}`"
+        )
+    matrices = {name: _matrix(data, name, path) for name in ("R_FDE", "R_MR", "R_MR2m")}
+    buffer = _read_json(sweep.run_dir(key) / "buffer.json", key).get("after_each_task", [])
+    return matrices, data["groups"], buffer
+
+
+def load_results(sweep: Sweep) -> Results:
+    """Every run of ``sweep`` and the reference predictors (``<runs_dir>/reference/metrics.json``)."""
+    rows: list[dict[str, Any]] = []
+    comp: list[dict[str, Any]] = []
+    matrices: dict[RunKey, dict[str, np.ndarray]] = {}
+    for key in sweep.runs():
+        R, groups, buffer = load_run(sweep, key)
+        matrices[key] = R
+        for group, values in groups.items():
+            for metric in METRICS:
+                value = values.get(metric)
+                if value is not None:
+                    rows.append({"method": key.method, "buffer": key.buffer, "seed": key.seed, "group": group,
+                                 "metric": metric, "value": float(value)})
+        for entry in buffer:
+            for task, slots in entry["slots"].items():
+                comp.append({"method": key.method, "buffer": key.buffer, "seed": key.seed,
+                             "after": entry["after"], "task": task, "slots": int(slots)})
+    ref_path = sweep.runs_dir / REFERENCE_FILE
+    ref = _read_json(ref_path, None)
+    reference = ref.get("predictors", {})
+    for name, per_task in reference.items():
+        shorts = [t.short for t in TASKS]
+        if set(per_task) != set(shorts):
+            raise MissingRunError(f"{ref_path}: predictor {name} lacks tasks {sorted(set(shorts) - set(per_task))}")
+        for group, n in GROUPS.items():
+            tasks = shorts[:n]
+            for metric, key, scale in (("fde", "fde", 1.0), ("mr", "mr", 100.0), ("mr_2m", "mr_2m", 100.0)):
+                avg = float(np.mean([per_task[t][key] for t in tasks])) * scale
+                for suffix, value in (("avg", avg), ("bwt", 0.0)):
+                    rows.append({"method": name, "buffer": 0, "seed": -1, "group": group,
+                                 "metric": f"{metric}_{suffix}", "value": value})
+    schema = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "group": pl.String, "metric": pl.String,
+              "value": pl.Float64}
+    comp_schema = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "after": pl.String, "task": pl.String,
+                   "slots": pl.Int64}
+    return Results(sweep, pl.DataFrame(rows, schema=schema), matrices, pl.DataFrame(comp, schema=comp_schema), reference,
+                   ref.get("train_samples", {}))

@@ -1,0 +1,38 @@
+"""Stage ``aggregate``: every run that params.yaml ``sweep`` lists -> ``reports/`` (see :mod:`pipeline.report.aggregate`).
+
+Reads params ``sweep``, ``report``, ``train.runs_dir``, ``train.snapshots``, ``data.samples_dir``,
+``data.maps_dir`` and ``model`` (to rebuild the predictor for the case study). A missing or
+incomplete run is an error naming it and the ``dvc repro`` target that makes it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from pipeline.errors import clean_errors
+from pipeline.params import load_params
+from pipeline.report.aggregate import REPORTS, aggregate
+from pipeline.report.results import Sweep, load_results
+
+
+@clean_errors
+def main(
+    params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
+    out: Path = typer.Option(REPORTS, "--out", help="Reports directory."),
+) -> None:
+    """Aggregate the runs over seeds into tables, figures, plots and reports/README.md."""
+    p = load_params(params)
+    sweep = Sweep.from_params(p)
+    console = Console()
+    with console.status(f"reading {len(sweep.runs())} runs"):
+        results = load_results(sweep)
+    train_samples = sum(results.train_samples.values())
+    with console.status("writing tables, plots and figures"):
+        aggregate(p, results, train_samples, out)
+    console.print(f"{len(sweep.runs())} runs over {len(sweep.seeds)} seeds -> {out}/ (README.md, metrics.json, plots/, figures/)")
+
+
+if __name__ == "__main__":
+    typer.run(main)
