@@ -148,7 +148,9 @@ def _open(path: Path) -> tuple[pq.ParquetFile, Shapes]:
     try:
         pf = pq.ParquetFile(path)
     except (pa.ArrowException, OSError, ValueError) as exc:
-        raise SampleFileError(f"{path}: not a readable Parquet file ({cut(' '.join(str(exc).split()), 120)})") from None
+        raise SampleFileError(
+            f"{path}: not a readable Parquet file ({cut(' '.join(str(exc).split()), 120)}); {_REMEDY}"
+        ) from None
     meta = pf.schema_arrow.metadata or {}
     version = meta.get(META_SCHEMA_VERSION)
     if version != SCHEMA_VERSION.encode():

@@ -505,7 +505,8 @@ def write_samples(
             chosen = _choose_targets(dense, split, cfg)
             _count(summary, dense, chosen)
             if chosen.any():
-                arrays = _build(dense, chosen, cfg)
+                with np.errstate(over="ignore", invalid="ignore"):  # absurd values: refused just below
+                    arrays = _build(dense, chosen, cfg)
                 _check_finite(arrays, where, scenario, split)
                 if drivable is not None:
                     origin_xy = np.stack([arrays["origin_x"], arrays["origin_y"]], axis=-1)
