@@ -78,7 +78,7 @@ sweep:
   main_buffer: 200          # Tables II-III, Figs. 5-7 (total memory; H2C: |M_sp| = |M_cp| = half)
   methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 8)
   buffer_sizes: [100, 200, 400]           # Table IV / Fig. 8; must include main_buffer
-  extra_methods: [er, derpp, h2c_sp_only, h2c_cp_only]   # extra table rows (below a rule), at main_buffer
+  extra_methods: [h2c_sp_only, h2c_cp_only]   # extra table rows (below a rule), at main_buffer; paper profile: + er, derpp
   # vanilla and joint (no memory) run once per seed; their run directory is bs0.
 
 model:
