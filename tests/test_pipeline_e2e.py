@@ -100,5 +100,5 @@ def test_repro_writes_samples_per_scenario_and_split(repo: Path) -> None:
 def test_repro_is_up_to_date_and_locked(repo: Path) -> None:
     lock = yaml.safe_load((repo / "dvc.lock").read_text())
     assert {f"preprocess@{s}" for s in SCENARIOS} | {f"simulate@{s}" for s in SCENARIOS} <= set(lock["stages"])
-    status = _run(["dvc", "status"], repo)
+    status = _run(["dvc", "status", *(f"{stage}@{s}" for stage in ("simulate", "preprocess") for s in SCENARIOS)], repo)
     assert "changed" not in status.stdout, status.stdout

@@ -8,7 +8,7 @@ alone (K = 1, against the learned predictor's six endpoints).
 * ``cv``, constant velocity: the last observed velocity (frame 10) held for 3 s.
 * ``ctra``, constant turn rate and acceleration: yaw rate and longitudinal acceleration estimated
   over the last 0.2 s (frames 8 -> 10, yaw from the heading features), held for 3 s and
-  integrated in 30 steps of 0.1 s; the speed never turns negative (a braking car stops).
+  integrated in 30 steps of 0.1 s (midpoint rule); the speed never turns negative (a braking car stops).
 """
 from __future__ import annotations
 
@@ -44,8 +44,9 @@ def constant_turn_rate_and_acceleration(batch: Batch) -> Tensor:
     yaw_rate = turn / span
     speed_now = torch.linalg.vector_norm(now[:, 2:4], dim=-1)
     accel = (speed_now - torch.linalg.vector_norm(before[:, 2:4], dim=-1)) / span
-    t = DT * torch.arange(1, HORIZON_STEPS + 1, dtype=hist.dtype, device=hist.device)  # [S]
-    speed = (speed_now[:, None] + accel[:, None] * t).clamp(min=0.0)  # [N, S], speed at the end of each step
+    # midpoint rule: each 0.1 s step moves at the speed and heading of its middle
+    t = DT * (torch.arange(HORIZON_STEPS, dtype=hist.dtype, device=hist.device) + 0.5)  # [S]
+    speed = (speed_now[:, None] + accel[:, None] * t).clamp(min=0.0)  # [N, S]
     heading = heading_now[:, None] + yaw_rate[:, None] * t
     step = speed * DT
     x = now[:, 0] + (step * torch.cos(heading)).sum(dim=1)

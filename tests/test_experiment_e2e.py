@@ -1,0 +1,115 @@
+"""End to end: the whole `dvc repro` (simulate -> preprocess -> reference, train runs -> aggregate) on tiny
+params in a temporary git repository; then one method's setting changes and only its runs rerun."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORTS = ["MA", "FT", "LN", "ZS2", "OF", "EP0", "GL", "ZS0"]
+
+
+def _run(cmd: list[str], cwd: Path, ok: bool = True) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
+    if ok:
+        assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+def _stages_run(output: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    repo = tmp_path_factory.mktemp("experiment")
+    for name in ("pipeline", "h2c"):
+        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", ".gitignore", ".dvcignore"):
+        shutil.copy(ROOT / name, repo / name)
+    (repo / "data" / "maps").mkdir(parents=True)
+    shutil.copy(ROOT / "data" / "paper_results.json", repo / "data")
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for scenario in params["scenarios"]:
+        shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
+    params["simulate"]["profile"] = "tiny"
+    params["simulate"]["profiles"] = {"tiny": {"train_samples": {s: 24 for s in SHORTS}, "val_cases": {s: 5 for s in SHORTS}}}
+    params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
+    params["train"]["snapshots"] = [1, 8]
+    params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
+                       "extra_methods": ["er"]}
+    params["report"]["case_study"]["methods"] = ["vanilla", "der"]
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    for split in ("train", "val"):
+        for d in (repo / "data" / "raw" / "simulated" / split, repo / "data" / "samples" / split):
+            d.mkdir(parents=True, exist_ok=True)
+    _run(["git", "init", "-q"], repo)
+    _run(["git", "config", "user.email", "test@example.com"], repo)
+    _run(["git", "config", "user.name", "test"], repo)
+    _run(["dvc", "init", "-q"], repo)
+    _run(["dvc", "config", "core.analytics", "false"], repo)
+    first = _run(["dvc", "repro"], repo)
+    (repo / "first_repro.log").write_text(first.stdout)
+    _run(["git", "add", "-A"], repo)
+    _run(["git", "commit", "-qm", "first"], repo)
+    return repo
+
+
+def test_repro_makes_every_report(repo: Path) -> None:
+    log = (repo / "first_repro.log").read_text()
+    stages = _stages_run(log)
+    expected_runs = {"train-nomem@vanilla-0", "train-nomem@vanilla-1", "train-nomem@joint-0", "train-nomem@joint-1",
+                     "train@der-8-0", "train@der-8-1", "train@der-16-0", "train@der-16-1",
+                     "train-extra@er-0", "train-extra@er-1"}
+    assert expected_runs | {"reference", "aggregate"} <= stages
+    reports = repo / "reports"
+    for name in ("README.md", "metrics.json", "runs.csv", "sweep.json"):
+        assert (reports / name).is_file(), name
+    for name in ("fig5_R_matrices.png", "fig6_case_study.png", "fig7_per_task.png", "fig8_bwt_by_buffer.png",
+                 "buffer_composition.png"):
+        assert (reports / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    metrics = json.loads((reports / "metrics.json").read_text())
+    assert set(metrics["groups"]) == {"I", "II", "III", "IV"}
+    assert {"vanilla", "der", "joint", "er", "cv", "ctra"} <= set(metrics["groups"]["IV"])
+    assert metrics["groups"]["IV"]["der"]["fde_avg"]["n"] == 2
+    assert set(metrics["buffer_sizes"]["der"]) == {"bs8", "bs16"}
+    readme = (reports / "README.md").read_text()
+    assert "Table II" in readme and "Table IV" in readme and "figures/fig6_case_study.png" in readme
+    assert "not the paper's numbers" in readme
+    # the run metrics are committed (DVC metrics, cache: false), the checkpoints are not
+    tracked = _run(["git", "ls-files", "runs"], repo).stdout.split()
+    assert "runs/der/bs16/seed1/metrics.json" in tracked and not any(p.endswith("checkpoint.pt") for p in tracked)
+    assert "changed" not in _run(["dvc", "status"], repo).stdout
+
+
+def test_changing_one_method_reruns_only_its_runs_and_diff_shows_it(repo: Path) -> None:
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["methods"]["der"]["alpha"] = 0.25
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    status = _run(["dvc", "status"], repo).stdout
+    stale = set(re.findall(r"^(\S+):$", status, flags=re.M))
+    assert stale == {"train@der-8-0", "train@der-8-1", "train@der-16-0", "train@der-16-1"}, status
+    second = _run(["dvc", "repro"], repo)
+    assert _stages_run(second.stdout) == stale | {"aggregate"}, second.stdout
+    assert "stale checkpoint removed, starting over" in second.stdout
+    _run(["git", "add", "-A"], repo)
+    _run(["git", "commit", "-qm", "der alpha 0.25"], repo)
+    diff = _run(["dvc", "metrics", "diff", "HEAD~1", "--targets", "reports/metrics.json"], repo).stdout
+    assert "groups.IV.der.fde_avg.mean" in diff
+    assert "groups.IV.er.fde_avg.mean" not in diff  # ER did not rerun: no change
+    report = _run(["h2c-report", "diff", "HEAD~1", "HEAD"], repo).stdout
+    assert "→" in report and "DER" in report and "cell(s) changed" in report
+    tables = _run(["h2c-report", "tables", "-f", "csv"], repo).stdout
+    assert tables.startswith("table,method,column,mean,std,n,best,significant")
+    noop = _run(["dvc", "repro"], repo).stdout
+    assert not _stages_run(noop), noop
