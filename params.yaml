@@ -94,5 +94,5 @@ report:
                             # the interval of (runner-up - best) excludes 0
   case_study:               # Fig. 6: one test case of this task, after learning 1, 4 and 8 tasks (train.snapshots)
     task: MA
-    row: 0                  # row of the task's val samples file
+    min_travel: 15.0        # the first test case (val file order) whose target travels at least this far (m) in 3 s
     methods: [vanilla, h2c] # at sweep.main_buffer (vanilla: no memory), seed sweep.seeds[0]

@@ -48,7 +48,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     params["train"]["snapshots"] = [1, 8]
     params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
                        "extra_methods": ["er"]}
-    params["report"]["case_study"]["methods"] = ["vanilla", "der"]
+    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     for split in ("train", "val"):
         for d in (repo / "data" / "raw" / "simulated" / split, repo / "data" / "samples" / split):

@@ -135,9 +135,13 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     if not after:
         raise ParamsError("params.yaml: train.snapshots is empty; the case study (report.case_study) needs at least one")
     samples = load_samples(Path(get(params, "data.samples_dir")) / "val" / f"{task.scenario}.parquet")
-    row = int(cs["row"])
-    if not 0 <= row < len(samples):
-        raise ParamsError(f"params.yaml: report.case_study.row {row} outside the {len(samples)} rows of {task.short}'s val set")
+    travel = float(cs["min_travel"])
+    moved = np.flatnonzero(np.linalg.norm(samples.tensors["target"].numpy(), axis=1) >= travel)
+    if moved.size == 0:
+        raise ParamsError(
+            f"params.yaml: report.case_study.min_travel {travel} m: no test case of {task.short} travels that far in 3 s"
+        )
+    row = int(moved[0])
     case = {k: v[row : row + 1] for k, v in samples.tensors.items()}
     meta = samples.meta.row(row, named=True)
     model_cfg = ModelConfig.from_params(params)
@@ -170,6 +174,15 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     title = (f"Fig. 6: case {meta['case_id']} (track {meta['track_id']}) of T{task.index + 1} {task.short}, seed {seed}; "
              "red: predicted heatmap, x: endpoints, green: ground truth")
     figures.case_study(panels, cs["methods"], after, lanes, title, path)
+
+
+def write_figures(params: dict[str, Any], results: Results, fig_dir: Path) -> None:
+    """Figs. 5-8 and the memory composition into ``fig_dir``."""
+    figures.r_matrices(results, fig_dir / "fig5_R_matrices.png")
+    figures.per_task(results, fig_dir / "fig7_per_task.png")
+    figures.bwt_by_buffer(results, fig_dir / "fig8_bwt_by_buffer.png")
+    figures.buffer_composition(results, fig_dir / "buffer_composition.png")
+    write_case_study(params, results, fig_dir / "fig6_case_study.png")
 
 
 # -- README -----------------------------------------------------------------------------------------
@@ -233,11 +246,6 @@ def aggregate(params: dict[str, Any], results: Results, train_samples: int, out:
     with atomic_path(out / "runs.csv") as tmp:
         results.values.sort("method", "buffer", "seed", "group", "metric").write_csv(tmp)
     write_plots(results, out / "plots")
-    fig_dir = out / "figures"
-    figures.r_matrices(results, fig_dir / "fig5_R_matrices.png")
-    figures.per_task(results, fig_dir / "fig7_per_task.png")
-    figures.bwt_by_buffer(results, fig_dir / "fig8_bwt_by_buffer.png")
-    figures.buffer_composition(results, fig_dir / "buffer_composition.png")
-    write_case_study(params, results, fig_dir / "fig6_case_study.png")
+    write_figures(params, results, out / "figures")
     with atomic_path(out / "README.md") as tmp:
         tmp.write_text(readme(results, params, train_samples, confidence))

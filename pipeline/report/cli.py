@@ -196,19 +196,12 @@ def plots(params: Path = typer.Option(Path("params.yaml"), "--params", help="Par
           reports: Path = REPORTS) -> None:
     """Regenerate the figures of reports/figures/ from the run directories (the aggregate stage's figures)."""
     from pipeline.params import load_params
-    from pipeline.report import figures
-    from pipeline.report.aggregate import write_case_study
+    from pipeline.report.aggregate import write_figures
     from pipeline.report.results import load_results
 
     p = load_params(params)
-    results = load_results(Sweep.from_params(p))
-    fig_dir = reports / "figures"
-    figures.r_matrices(results, fig_dir / "fig5_R_matrices.png")
-    figures.per_task(results, fig_dir / "fig7_per_task.png")
-    figures.bwt_by_buffer(results, fig_dir / "fig8_bwt_by_buffer.png")
-    figures.buffer_composition(results, fig_dir / "buffer_composition.png")
-    write_case_study(p, results, fig_dir / "fig6_case_study.png")
-    Console().print(f"figures written to {fig_dir}/")
+    write_figures(p, load_results(Sweep.from_params(p)), reports / "figures")
+    Console().print(f"figures written to {reports / 'figures'}/")
 
 
 def _flatten(metrics: dict[str, Any]) -> dict[tuple[str, str, str], float]:

@@ -3,8 +3,9 @@
 * Fig. 5 ``fig5_R_matrices.png``: Group I result matrices R_FDE (m) and R_MR (%) of every continual
   method at the main buffer size, mean over seeds (row c: after training on tasks 1..c).
 * Fig. 6 ``fig6_case_study.png``: one test case on the real map (target-frame axes, metres): lanes,
-  target history and future, surrounding vehicles, the predicted heatmap, the six endpoints and the
-  ground truth, after learning 1, 4 and 8 tasks, one row per method.
+  target history and future, surrounding vehicles, the predicted heatmap (relative to its peak,
+  cells under 2 % of it blank), the six endpoints and the ground truth, after learning 1, 4 and 8
+  tasks, one row per method.
 * Fig. 7 ``fig7_per_task.png``: per-task FDE and MR after all tasks, mean with a ±1 std band.
 * Fig. 8 ``fig8_bwt_by_buffer.png``: Group IV MR-BWT and FDE-BWT by buffer size, mean lines and
   per-seed points.
@@ -151,8 +152,9 @@ def case_study(panels: Sequence[Sequence[dict]], methods: Sequence[str], after: 
             ax, p = axes[i, j], panels[i][j]
             for line in lanes:
                 ax.plot(line[:, 0], line[:, 1], color="0.75", linewidth=0.7)
-            ax.imshow(p["heatmap"], origin="lower", extent=(X_MIN, X_MAX, Y_MIN, Y_MAX), cmap="Reds", alpha=0.8,
-                      vmin=0, vmax=max(float(p["heatmap"].max()), 1e-6))
+            heat = p["heatmap"] / max(float(p["heatmap"].max()), 1e-12)  # relative to the panel's peak
+            ax.imshow(np.ma.masked_less(heat, 0.02), origin="lower", extent=(X_MIN, X_MAX, Y_MIN, Y_MAX), cmap="Reds",
+                      alpha=0.85, vmin=0, vmax=1)
             agents, valid = p["agents"], p["valid"]
             for a in range(1, agents.shape[0]):
                 if valid[a].any():
