@@ -30,8 +30,8 @@ simulate:
   stop_dwell: 1.0           # standstill at an all-way-stop line (s)
   profiles:
     default:
-      train_samples: {MA: 800, FT: 800, LN: 800, ZS2: 800, OF: 800, EP0: 800, GL: 800, ZS0: 800}
-      val_cases: {MA: 150, FT: 150, LN: 150, ZS2: 150, OF: 150, EP0: 150, GL: 150, ZS0: 150}
+      train_samples: {MA: 640, FT: 640, LN: 640, ZS2: 640, OF: 640, EP0: 640, GL: 640, ZS0: 640}
+      val_cases: {MA: 120, FT: 120, LN: 120, ZS2: 120, OF: 120, EP0: 120, GL: 120, ZS0: 120}
     paper:
       train_samples: {MA: 33456, FT: 66256, LN: 3400, ZS2: 15400, OF: 7904, EP0: 9136, GL: 81640, ZS0: 35512}
       val_cases: {MA: 1178, FT: 2452, LN: 238, ZS2: 1043, OF: 568, EP0: 556, GL: 3050, ZS0: 1084}
@@ -78,7 +78,7 @@ sweep:
   main_buffer: 200          # Tables II-III, Figs. 5-7 (total memory; H2C: |M_sp| = |M_cp| = half)
   methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 8)
   buffer_sizes: [100, 200, 400]           # Table IV / Fig. 8; must include main_buffer
-  extra_methods: [h2c_sp_only, h2c_cp_only]   # extra table rows (below a rule), at main_buffer; paper profile: + er, derpp
+  extra_methods: [er]       # extra table rows (below a rule), at main_buffer; paper profile: er, derpp, h2c_sp_only, h2c_cp_only
   # vanilla and joint (no memory) run once per seed; their run directory is bs0.
 
 model:

@@ -1,6 +1,6 @@
 # The default profile (a fresh clone's `dvc repro`, about 40 minutes on a 2-core CPU): `h2c-stage profile default`.
 simulate:
-  profile: default               # 800 training samples and 150 validation cases per task
+  profile: default               # 640 training samples and 120 validation cases per task
 preprocess:
   raster_resolution: 2.0         # 23 x 44 pixels: ~2.3x cheaper steps than 1 m
 sweep:
@@ -8,4 +8,4 @@ sweep:
   main_buffer: 200
   methods: [agem, der, gss, h2c]
   buffer_sizes: [100, 200, 400]
-  extra_methods: [h2c_sp_only, h2c_cp_only]
+  extra_methods: [er]
