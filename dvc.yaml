@@ -193,6 +193,8 @@ stages:
     outs:
       - reports/runs.csv:
           cache: false
+      - reports/sweep.json:
+          cache: false
       - reports/README.md:
           cache: false
 
