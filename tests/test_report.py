@@ -6,6 +6,8 @@ import io
 import json
 import math
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -155,6 +157,13 @@ def test_renderers_markdown_latex_csv(tmp_path: Path) -> None:
     body = [ln for ln in tex.splitlines() if ln.endswith(r"\\")]
     assert {ln.count("&") for ln in body} == {len(tables[2].columns)}
     assert r"\textbf{" in tex and r"$\pm$" in tex and "(1.2 \\%)" in tex  # 10 / 800 samples
+    engine = shutil.which("pdflatex")
+    if engine:  # compile it where a TeX engine is installed (Debian: texlive-latex-base, texlive-latex-recommended)
+        doc = tmp_path / "t.tex"
+        doc.write_text("\\documentclass{article}\\usepackage{booktabs}\\begin{document}\n" + tex + "\\end{document}\n")
+        proc = subprocess.run([engine, "-interaction=nonstopmode", "-halt-on-error", doc.name], cwd=tmp_path,
+                              capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stdout[-2000:]
     rows = list(csv.DictReader(io.StringIO(to_csv(tables))))
     cell = next(r for r in rows if r["table"] == "IV" and r["method"] == "h2c" and r["column"].startswith("10 "))
     ref = next(c for r in tables[2].sections[0] if r.method == "h2c" for c in r.cells[:1])
