@@ -90,7 +90,8 @@ def beyond_noise(best: dict[int, float], runner_up: dict[int, float], confidence
 
 
 def mark_best(sections: list[list[Row]], candidates: set[str], confidence: float) -> None:
-    """Mark, per column, the lowest mean among rows of ``candidates`` (and whether it beats the runner-up)."""
+    """Mark, per column, the lowest mean among rows of ``candidates`` (ties: all of them, none significant),
+    and whether it beats the runner-up beyond seed noise (:func:`beyond_noise`)."""
     rows = [r for section in sections for r in section if r.method in candidates]
     if not rows:
         return
@@ -98,9 +99,11 @@ def mark_best(sections: list[list[Row]], candidates: set[str], confidence: float
         ranked = sorted((r.cells[j] for r in rows if r.cells[j].mean is not None), key=lambda c: c.mean)
         if not ranked:
             continue
-        ranked[0].best = True
-        if len(ranked) > 1:
-            ranked[0].significant = beyond_noise(ranked[0].seeds, ranked[1].seeds, confidence)
+        best = [c for c in ranked if c.mean == ranked[0].mean]
+        for c in best:
+            c.best = True
+        if len(best) == 1 and len(ranked) > 1:
+            best[0].significant = beyond_noise(best[0].seeds, ranked[1].seeds, confidence)
 
 
 def _seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: str) -> dict[int, float]:
@@ -134,7 +137,7 @@ def group_table(key: str, values: pl.DataFrame, sweep: Sweep, confidence: float,
     present_refs = set(values.filter(pl.col("seed") == -1)["method"].to_list())
     sections.append([row(m) for m in REFERENCE_METHODS if m in present_refs])
     sections = [s for s in sections if s]
-    mark_best(sections, {m for m in (*sweep.methods, *sweep.extra_methods, "vanilla")} - {"joint"}, confidence)
+    mark_best(sections, {"vanilla", *sweep.methods, *sweep.extra_methods}, confidence)
     columns = [f"{g} {family.upper()}-{kind.upper()}" for g in groups for kind in ("avg", "bwt")]
     buffer_note = f"buffer size {sweep.main_buffer} (Vanilla, Joint: none)"
     return Table(key, f"Table {key}: {title}, {buffer_note}", _caption(confidence, len(sweep.seeds)), columns, sections)
