@@ -46,17 +46,19 @@ def r_matrices(results: Results, path: Path) -> None:
     sweep = results.sweep
     methods = [m for m in sweep.table_methods if m != "joint"]
     n = GROUPS["I"]
-    fig, axes = plt.subplots(2, len(methods), figsize=(2.6 * len(methods), 5.4), squeeze=False)
-    for j, method in enumerate(methods):
-        for i, (name, scale, unit) in enumerate((("R_FDE", 1.0, "m"), ("R_MR", 100.0, "%"))):
-            R = _mean_matrix(results, method, sweep.buffer_of(method), name)[:n, :n] * scale
+    fig, axes = plt.subplots(2, len(methods), figsize=(2.4 * len(methods), 5.2), squeeze=False)
+    for i, (name, scale, unit) in enumerate((("R_FDE", 1.0, "m"), ("R_MR", 100.0, "%"))):
+        mats = [_mean_matrix(results, m, sweep.buffer_of(m), name)[:n, :n] * scale for m in methods]
+        vmax = float(np.nanmax(np.stack(mats)))  # one colour scale per metric, shared by the methods
+        for j, (method, R) in enumerate(zip(methods, mats)):
             ax = axes[i, j]
-            ax.imshow(np.ma.masked_invalid(R), cmap="magma_r", vmin=0)
+            ax.imshow(np.ma.masked_invalid(R), cmap="magma_r", vmin=0, vmax=vmax)
             for (r, c), v in np.ndenumerate(R):
                 if np.isfinite(v):
-                    ax.text(c, r, f"{v:.1f}", ha="center", va="center", fontsize=7, color="tab:blue")
+                    ax.text(c, r, f"{v:.1f}", ha="center", va="center", fontsize=6.5,
+                            color="white" if v > 0.55 * vmax else "black")
             ax.set_xticks(range(n), SHORTS[:n], fontsize=7)
-            ax.set_yticks(range(n), [f"after {s}" for s in SHORTS[:n]], fontsize=7)
+            ax.set_yticks(range(n), [f"after {s}" for s in SHORTS[:n]] if j == 0 else [], fontsize=7)
             ax.set_title(f"{LABELS[method]}: {name.replace('R_', '')} ({unit})", fontsize=9)
     fig.suptitle(f"Fig. 5: Group I result matrices (buffer {sweep.main_buffer}, mean over seeds)", fontsize=10)
     _save(fig, path)

@@ -26,7 +26,6 @@ import polars as pl
 from pipeline.errors import InputError
 from pipeline.params import ParamsError, get
 from pipeline.tasks import GROUPS, TASKS
-from pipeline.train.learners import SETTINGS
 
 #: Methods without memory: one run per seed, run directory ``bs0``.
 MEMORY_FREE_RUNS: tuple[str, ...] = ("vanilla", "joint")
@@ -88,6 +87,8 @@ class Sweep:
                 raise ParamsError(f"params.yaml: sweep.{name} lists a value twice: {list(values)!r}")
         if main not in sizes:
             raise ParamsError(f"params.yaml: sweep.main_buffer ({main!r}) must be one of sweep.buffer_sizes {list(sizes)}")
+        from pipeline.train.learners import SETTINGS  # torch: imported only when params are checked
+
         methods, extra = tuple(get(params, "sweep.methods")), tuple(get(params, "sweep.extra_methods") or ())
         for name, values in (("methods", methods), ("extra_methods", extra)):
             for m in values:

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 
 import polars as pl
 from rich.table import Table as RichTable
-from scipy import stats
 
 from pipeline.report.results import LABELS, MEMORY_FREE_RUNS, Sweep
 from pipeline.tasks import GROUPS
@@ -85,6 +84,8 @@ def beyond_noise(best: dict[int, float], runner_up: dict[int, float], confidence
     sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1))
     if sd == 0.0:
         return mean > 0.0
+    from scipy import stats  # imported when needed: keeps `h2c-report` quick to start
+
     half = stats.t.ppf(0.5 + confidence / 2.0, n - 1) * sd / math.sqrt(n)
     return mean - half > 0.0
 
