@@ -167,7 +167,10 @@ stages:
   aggregate:
     cmd: python -m pipeline.stages.aggregate
     deps:
-      - pipeline/report
+      - pipeline/report/results.py
+      - pipeline/report/tables.py
+      - pipeline/report/figures.py
+      - pipeline/report/aggregate.py
       - pipeline/train/model.py
       - pipeline/stages/aggregate.py
       - data/paper_results.json

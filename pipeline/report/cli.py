@@ -153,13 +153,13 @@ def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) 
                     cells.append(Cell(v["mean"], v["std"], 10) if v else Cell(None, None, 0))
             rows.append(Row(PAPER_METHODS.get(name, name), name, cells))
         columns = [f"{g} {family.upper()}-{kind.upper()}" for g in groups for kind in ("avg", "bwt")]
-        out.append(Table(key, f"Table {key}, {source}: {paper['tables'][key]['title']}", paper["source"], columns, [rows]))
+        out.append(Table(key, f"Table {key}, {source}: {paper['tables'][key]['title']}", "Published values.", columns, [rows]))
     if "IV" in groups and "fde" in metrics:
         values = paper["tables"]["IV"]["values"]
         sizes = sorted({int(b) for per in values.values() for b in per})
         rows = [Row(PAPER_METHODS.get(n, n), n, [Cell(per[str(b)]["mean"], per[str(b)]["std"], 10) if str(b) in per
                                                   else Cell(None, None, 0) for b in sizes]) for n, per in values.items()]
-        out.append(Table("IV", f"Table IV, {source}: {paper['tables']['IV']['title']}", paper["source"],
+        out.append(Table("IV", f"Table IV, {source}: {paper['tables']['IV']['title']}", "Published values.",
                          [str(b) for b in sizes], [rows]))
     return out
 
@@ -224,12 +224,15 @@ def _metrics_at(rev: Optional[str], target: str) -> dict[str, Any]:
     import dvc.api
     from dvc.exceptions import DvcException
 
+    where = f"{target} at {rev or 'the workspace'}"
     try:
         shown = dvc.api.metrics_show(target, rev=rev)
-    except DvcException as exc:
-        raise InputError(f"{target} at {rev or 'the workspace'}: {str(exc)[:120]}") from None
+    except FileNotFoundError:
+        raise InputError(f"{where}: not found (no reports at that revision: `dvc repro aggregate`, then commit)") from None
+    except (DvcException, OSError) as exc:
+        raise InputError(f"{where}: {str(exc)[:120]}") from None
     if not shown:
-        raise InputError(f"{target} at {rev or 'the workspace'}: no metrics (was `dvc repro aggregate` run and committed there?)")
+        raise InputError(f"{where}: no metrics (was `dvc repro aggregate` run and committed there?)")
     return shown
 
 
