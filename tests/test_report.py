@@ -204,9 +204,7 @@ def _reports(tmp_path: Path) -> Path:
     reports.mkdir()
     res.values.write_csv(reports / "runs.csv")
     write_json(reports / "metrics.json", mj(res))
-    write_json(reports / "sweep.json", {"seeds": list(sw.seeds), "main_buffer": sw.main_buffer, "methods": list(sw.methods),
-                                        "buffer_sizes": list(sw.buffer_sizes), "extra_methods": list(sw.extra_methods),
-                                        "runs_dir": str(sw.runs_dir), "train_samples": 800, "confidence": 0.95})
+    write_json(reports / "sweep.json", {**sw.to_json(), "train_samples": 800, "confidence": 0.95})
     return reports
 
 

@@ -14,7 +14,6 @@ import csv
 import io
 import json
 import math
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path, write_json
 from pipeline.params import ParamsError, get
 from pipeline.report import figures
-from pipeline.report.results import Results, RunKey
+from pipeline.report.results import METRICS, Results, RunKey
 from pipeline.report.tables import Cell, buffer_table, group_table, summarise, to_markdown
 from pipeline.tasks import GROUPS, TASKS, Task
 from pipeline.train.metrics import fde
@@ -43,6 +42,15 @@ def _cell_json(cell: Cell) -> dict[str, Any]:
     return {"mean": cell.mean, "std": cell.std, "n": cell.n}
 
 
+def _cells(sel: pl.DataFrame, metrics: tuple[str, ...]) -> dict[str, Any]:
+    """``{metric: {mean, std, n}}`` over the seeds of ``sel`` (rows of one method, buffer and group)."""
+    return {
+        metric: _cell_json(summarise(dict(zip(part["seed"].to_list(), part["value"].to_list()))))
+        for metric in metrics
+        if (part := sel.filter(pl.col("metric") == metric)).height
+    }
+
+
 def metrics_json(results: Results) -> dict[str, Any]:
     sweep, v = results.sweep, results.values
     out: dict[str, Any] = {"groups": {}, "buffer_sizes": {}}
@@ -52,20 +60,12 @@ def metrics_json(results: Results) -> dict[str, Any]:
         for method in rows:
             buffer = sweep.buffer_of(method) if method in (*sweep.table_methods, *sweep.extra_methods) else 0
             sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == buffer) & (pl.col("group") == group))
-            out["groups"][group][method] = {
-                metric: _cell_json(summarise(dict(zip(part["seed"].to_list(), part["value"].to_list()))))
-                for metric in ("fde_avg", "fde_bwt", "mr_avg", "mr_bwt", "mr_2m_avg", "mr_2m_bwt")
-                if (part := sel.filter(pl.col("metric") == metric)).height
-            }
+            out["groups"][group][method] = _cells(sel, METRICS)
     for method in sweep.methods:
         out["buffer_sizes"][method] = {}
         for b in sweep.buffer_sizes:
             sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == b) & (pl.col("group") == "IV"))
-            out["buffer_sizes"][method][f"bs{b}"] = {
-                metric: _cell_json(summarise(dict(zip(part["seed"].to_list(), part["value"].to_list()))))
-                for metric in ("fde_bwt", "mr_bwt")
-                if (part := sel.filter(pl.col("metric") == metric)).height
-            }
+            out["buffer_sizes"][method][f"bs{b}"] = _cells(sel, ("fde_bwt", "mr_bwt"))
     return out
 
 
@@ -80,8 +80,7 @@ def _write_csv(path: Path, header: list[str], rows: list[list[Any]]) -> None:
 
 
 def _last_row_means(results: Results, method: str, buffer: int, name: str, scale: float) -> list[float]:
-    mats = [R[name][-1] for k, R in results.matrices.items() if k.method == method and k.buffer == buffer]
-    return list(np.mean(np.stack(mats), axis=0) * scale)
+    return list(results.stack(method, buffer, name)[:, -1].mean(axis=0) * scale)
 
 
 def write_plots(results: Results, out: Path) -> None:
@@ -238,11 +237,7 @@ def aggregate(params: dict[str, Any], results: Results, train_samples: int, out:
     if not 0.0 < confidence < 1.0 or math.isnan(confidence):
         raise ParamsError(f"params.yaml: report.confidence must be in (0, 1), got {confidence!r}")
     write_json(out / "metrics.json", metrics_json(results))
-    write_json(out / "sweep.json", {
-        **{k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v)
-           for k, v in asdict(results.sweep).items()},
-        "train_samples": train_samples, "confidence": confidence,
-    })
+    write_json(out / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": confidence})
     with atomic_path(out / "runs.csv") as tmp:
         results.values.sort("method", "buffer", "seed", "group", "metric").write_csv(tmp)
     write_plots(results, out / "plots")

@@ -59,8 +59,7 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
             raise InputError(f"{path}: not found; make the reports with `dvc repro aggregate` (or `make repro`)")
     try:
         meta = json.loads(sweep_file.read_text())
-        sweep = Sweep(tuple(meta["seeds"]), meta["main_buffer"], tuple(meta["methods"]), tuple(meta["buffer_sizes"]),
-                      tuple(meta["extra_methods"]), Path(meta["runs_dir"]))
+        sweep = Sweep.from_json(meta)
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise InputError(f"{sweep_file}: not a sweep description written by `aggregate` ({str(exc)[:60]})") from None
     try:

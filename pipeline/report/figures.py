@@ -37,18 +37,13 @@ def _save(fig: plt.Figure, path: Path) -> None:
     plt.close(fig)
 
 
-def _mean_matrix(results: Results, method: str, buffer: int, name: str) -> np.ndarray:
-    mats = [R[name] for key, R in results.matrices.items() if key.method == method and key.buffer == buffer]
-    return np.mean(np.stack(mats), axis=0) if mats else np.full((len(TASKS),) * 2, np.nan)
-
-
 def r_matrices(results: Results, path: Path) -> None:
     sweep = results.sweep
     methods = [m for m in sweep.table_methods if m != "joint"]
     n = GROUPS["I"]
     fig, axes = plt.subplots(2, len(methods), figsize=(2.4 * len(methods), 5.2), squeeze=False)
     for i, (name, scale, unit) in enumerate((("R_FDE", 1.0, "m"), ("R_MR", 100.0, "%"))):
-        mats = [_mean_matrix(results, m, sweep.buffer_of(m), name)[:n, :n] * scale for m in methods]
+        mats = [results.stack(m, sweep.buffer_of(m), name).mean(axis=0)[:n, :n] * scale for m in methods]
         vmax = float(np.nanmax(np.stack(mats)))  # one colour scale per metric, shared by the methods
         for j, (method, R) in enumerate(zip(methods, mats)):
             ax = axes[i, j]
@@ -71,8 +66,7 @@ def per_task(results: Results, path: Path) -> None:
     x = np.arange(len(TASKS))
     for ax, (name, scale, unit) in zip(axes, (("R_FDE", 1.0, "FDE (m)"), ("R_MR", 100.0, "MR (%)"))):
         for method in sweep.table_methods:
-            rows = np.stack([R[name][last] for key, R in results.matrices.items()
-                             if key.method == method and key.buffer == sweep.buffer_of(method)]) * scale
+            rows = results.stack(method, sweep.buffer_of(method), name)[:, last] * scale
             mean, std = rows.mean(axis=0), rows.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(len(TASKS))
             ax.plot(x, mean, marker="o", label=LABELS[method], linestyle="--" if method == "joint" else "-")
             ax.fill_between(x, mean - std, mean + std, alpha=0.15)

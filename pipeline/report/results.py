@@ -24,7 +24,7 @@ import numpy as np
 import polars as pl
 
 from pipeline.errors import InputError
-from pipeline.params import ParamsError, get
+from pipeline.params import ParamsError, check_keys, get
 from pipeline.tasks import GROUPS, TASKS
 
 #: Methods without memory: one run per seed, run directory ``bs0``.
@@ -72,11 +72,7 @@ class Sweep:
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> Sweep:
-        section = get(params, "sweep")
-        known = ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods")
-        unknown = sorted(set(section) - set(known))
-        if unknown:
-            raise ParamsError(f"params.yaml: unknown key(s) sweep.{', sweep.'.join(unknown)}; known: {', '.join(known)}")
+        check_keys(get(params, "sweep"), ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods"), "sweep")
         seeds = tuple(get(params, "sweep.seeds"))
         sizes = tuple(get(params, "sweep.buffer_sizes"))
         main = get(params, "sweep.main_buffer")
@@ -101,6 +97,17 @@ class Sweep:
         if set(methods) & set(extra):
             raise ParamsError(f"params.yaml: sweep.methods and sweep.extra_methods share {sorted(set(methods) & set(extra))}")
         return cls(seeds, main, methods, sizes, extra, Path(get(params, "train.runs_dir")))
+
+    def to_json(self) -> dict[str, Any]:
+        """The sweep as ``reports/sweep.json`` records it (read back by :meth:`from_json`)."""
+        return {"seeds": list(self.seeds), "main_buffer": self.main_buffer, "methods": list(self.methods),
+                "buffer_sizes": list(self.buffer_sizes), "extra_methods": list(self.extra_methods),
+                "runs_dir": str(self.runs_dir)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Sweep:
+        return cls(tuple(data["seeds"]), data["main_buffer"], tuple(data["methods"]), tuple(data["buffer_sizes"]),
+                   tuple(data["extra_methods"]), Path(data["runs_dir"]))
 
     @property
     def table_methods(self) -> tuple[str, ...]:
@@ -129,6 +136,10 @@ class Results:
     composition: pl.DataFrame | None = None
     reference: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     train_samples: dict[str, int] = field(default_factory=dict)
+
+    def stack(self, method: str, buffer: int, name: str) -> np.ndarray:
+        """Matrix ``name`` of every seed of (``method``, ``buffer``): ``[seeds, n, n]`` (NaN where not evaluated)."""
+        return np.stack([R[name] for key, R in self.matrices.items() if key.method == method and key.buffer == buffer])
 
 
 def _read_json(path: Path, key: RunKey | None) -> dict[str, Any]:
