@@ -5,7 +5,7 @@ One process, fixed random batches of the contract's shapes (7 raster channels, 8
 
 * ``vanilla``   batch-8 forward + backward + Adam step (the unit: every ratio is ``/ vanilla``)
 * ``fb16``, ``fb24``  ordinary batched forward + backward of the summed task loss on 16 / 24 samples
-* ``ps16``, ``ps24``  ``h2c.grads.per_sample_grads`` on 16 / 24 samples (task loss / H2C mixed loss)
+* ``ps16``, ``ps24``  ``h2c.grads.per_sample_grads`` on 16 / 24 samples (task loss)
 * ``scoring``   one separation-buffer scoring: per-sample grads of 8 new + 8 memory samples + scores
 * ``h2c``       ``H2C.observe`` (fused step) with full buffers: [8 new; 8 M_sp; 8 M_cp]
 
@@ -31,7 +31,7 @@ import torch
 from h2c.buffers import separation_scores
 from h2c.grads import per_sample_grads
 from h2c.learner import H2C
-from h2c.loss import LOGITS_INIT, REPLAY_WEIGHT, mixed_loss
+from h2c.loss import LOGITS_INIT
 from h2c.interface import Batch, concat
 from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters, task_loss
 
@@ -72,11 +72,9 @@ def main() -> None:
     b16 = random_batch(16, 100, g)
     with torch.no_grad():
         init = model(b16)
-    mem8 = {**random_batch(8, 200, g), LOGITS_INIT: init[:8].clone(), REPLAY_WEIGHT: torch.ones(8)}
-    new8 = {**b8, LOGITS_INIT: torch.zeros_like(init[:8]), REPLAY_WEIGHT: torch.zeros(8)}
-    mixed24 = concat(new8, mem8, {**mem8, "sample_id": mem8["sample_id"] + 50}, keys=list(new8))
+    mem8 = {**random_batch(8, 200, g), LOGITS_INIT: init[:8].clone()}
+    scored24 = concat(b8, mem8, {**mem8, "sample_id": mem8["sample_id"] + 50}, keys=list(b8))
     b24 = random_batch(24, 300, g)
-    mixed = mixed_loss(task_loss)
 
     vanilla_model = copy.deepcopy(model)
     opt = torch.optim.Adam(vanilla_model.parameters(), lr=1e-3)
@@ -96,11 +94,11 @@ def main() -> None:
 
     def scoring() -> None:
         new = per_sample_grads(model, task_loss, b8).grads
-        mem = per_sample_grads(model, mixed, mem8).grads
+        mem = per_sample_grads(model, task_loss, mem8).grads
         separation_scores(new, mem)
 
     def scoring_fused() -> None:
-        g16 = per_sample_grads(model, mixed, concat(new8, mem8, keys=list(new8))).grads
+        g16 = per_sample_grads(model, task_loss, concat(b8, mem8, keys=list(b8))).grads
         separation_scores(g16[:8], g16[8:])
 
     learner = H2C(copy.deepcopy(model), task_loss, lr=1e-3, generator=torch.Generator().manual_seed(1), buffer_size=32)
@@ -118,7 +116,7 @@ def main() -> None:
         "fb16": fwd_bwd(b16),
         "fb24": fwd_bwd(b24),
         "ps16": lambda: per_sample_grads(model, task_loss, b16),
-        "ps24": lambda: per_sample_grads(model, mixed, mixed24),
+        "ps24": lambda: per_sample_grads(model, task_loss, scored24),
         "scoring": scoring,
         "scoring1": scoring_fused,
         "h2c": h2c_step,

@@ -101,15 +101,19 @@ class ReservoirBuffer(MemoryBuffer):
 CompletionBuffer = ReservoirBuffer
 
 
+#: Algorithm 1's score of a sample with nothing to compare it with (an empty buffer), as GSS-greedy.
+FIRST_SCORE = 0.1
+
+
 def separation_scores(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
     """Algorithm 1 score q_j = 1 + max_b cos(g_j, G_b), in [0, 2], shape [N].
 
     ``new_grads`` [N, P] are the new samples' gradients, ``memory_grads`` [B, P] those of B
-    memory samples. A zero gradient has cosine 0 with everything. With no memory sample to
-    compare against (B = 0) the score is the neutral 1.
+    memory samples, both of the same loss. A zero gradient has cosine 0 with everything. With
+    no memory sample to compare against (B = 0) the score is :data:`FIRST_SCORE`.
     """
     if memory_grads.shape[0] == 0:
-        return torch.ones(new_grads.shape[0], dtype=new_grads.dtype, device=new_grads.device)
+        return torch.full((new_grads.shape[0],), FIRST_SCORE, dtype=new_grads.dtype, device=new_grads.device)
     cos = F.normalize(new_grads, dim=1) @ F.normalize(memory_grads, dim=1).T  # [N, B]
     return (1.0 + cos.max(dim=1).values).clamp(0.0, 2.0)
 

@@ -9,17 +9,17 @@ loss and L_replay = task loss + distillation to the stored logits (:mod:`h2c.los
 the step the new samples are offered to both buffers, stored with ``logits_init`` = the
 model's logits on them from this step's forward pass (before the update, as DER stores
 them). The separation scores q_j compare each new sample's task-loss gradient with the
-replay-loss gradients of the first ``compare`` samples of the M_sp draw (so R_sp doubles as
-the B comparison samples; B = min(compare, |M_sp|)); all gradients are taken at the
-parameters before the update. A memory sample's replay-loss gradient is the loss it is
-trained with; for a sample just inserted it equals its task-loss gradient (its logits
-equal ``logits_init``).
+task-loss gradients of the first ``compare`` samples of the M_sp draw (so R_sp doubles as
+the B comparison samples; B = min(compare, |M_sp|)), one loss l for both as in the paper's
+Algorithm 1 (and GSS); all gradients are taken at the parameters before the update. With
+nothing to compare against (an empty M_sp) a sample's score is Algorithm 1's 0.1.
 
-Fused path (default): per-sample gradients are computed once, with ``vmap``, for the
-samples that are scored, the concatenation [S ; R_sp]; the scores come from its rows and
-their weighted sum is their part of the training gradient (no second backward over them).
-The completion term needs no per-sample gradients: one ordinary backward over R_cp adds its
-part. The plain path (``fused=False``, and the completion-only ablation, which scores
+Fused path (default): per-sample task-loss gradients are computed once, with ``vmap``, for
+the samples that are scored, the concatenation [S ; R_sp]; the scores come from its rows and
+their weighted sum is the task-loss part of the training gradient. The rest of L needs no
+per-sample gradients: one ordinary forward and backward over [R_cp ; replayed R_sp] adds
+the completion term (task loss + distillation) and the separation replay's distillation
+term. The plain path (``fused=False``, and the completion-only ablation, which scores
 nothing) does an ordinary backward of L plus, when there is a separation buffer, separate
 per-sample gradients for the scores; both paths give the same result up to float rounding.
 
@@ -37,7 +37,7 @@ from torch import Tensor, nn
 from h2c.buffers import MemoryBuffer, ReservoirBuffer, SeparationBuffer, separation_scores
 from h2c.grads import per_sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
-from h2c.loss import LOGITS_INIT, REPLAY_WEIGHT, mixed_loss, replay_loss
+from h2c.loss import LOGITS_INIT, distillation_error, replay_loss
 
 
 class H2C(Learner):
@@ -75,7 +75,6 @@ class H2C(Learner):
         self.replay_batch = replay_batch
         self.fused = fused
         self.replay_loss = replay_loss(loss_fn)
-        self.mixed_loss = mixed_loss(loss_fn)
 
     def observe(self, batch: Batch) -> float:
         """One step on ``batch`` plus replay, then insertion into the buffers; returns L (float)."""
@@ -102,31 +101,33 @@ class H2C(Learner):
     ) -> tuple[float, Tensor, Tensor]:
         n, n_sp = batch_size(batch), (batch_size(sp) if sp else 0)
         self.optimizer.zero_grad(set_to_none=True)
-        cp_loss = 0.0
-        if cp:  # completion term: one ordinary backward, its gradient lands in .grad first
-            term = self.beta * self.replay_loss(self.model(cp), cp).mean()
-            term.backward()
-            cp_loss = float(term.detach())
-        weights = [torch.full((n,), 1.0 / n)]
-        if n_sp:
-            device = sp[LOGITS_INIT].device
-            new = {
-                **batch,
-                LOGITS_INIT: sp[LOGITS_INIT].new_zeros((n, *sp[LOGITS_INIT].shape[1:])),  # unused: weight 0
-                REPLAY_WEIGHT: torch.zeros(n, device=device),
-            }
-            memory = {**sp, REPLAY_WEIGHT: torch.ones(n_sp, device=device)}
-            scored, loss_fn = concat(new, memory, keys=list(new)), self.mixed_loss
-            train = torch.full((n_sp_train,), self.alpha / n_sp_train)
-            weights.append(torch.cat([train, torch.zeros(n_sp - n_sp_train)]))  # compare-only: weight 0
-        else:
-            scored, loss_fn = batch, self.loss_fn
-        g = per_sample_grads(self.model, loss_fn, scored)
-        w = torch.cat(weights).to(g.grads)
+        ordinary_loss = self._ordinary_terms(select(sp, slice(0, n_sp_train)) if n_sp_train else {}, cp)
+        scored = concat(batch, sp, keys=list(batch)) if n_sp else batch
+        g = per_sample_grads(self.model, self.loss_fn, scored)
+        w = torch.zeros(n + n_sp, dtype=g.grads.dtype, device=g.grads.device)
+        w[:n] = 1.0 / n
+        if n_sp_train:
+            w[n : n + n_sp_train] = self.alpha / n_sp_train  # the rest of the draw is compare-only: weight 0
         write_grad(self.model, w @ g.grads, accumulate=True)
         self.optimizer.step()
         q = separation_scores(g.grads[:n], g.grads[n : n + n_compare])
-        return float(w @ g.losses) + cp_loss, g.logits[:n], q
+        return float(w @ g.losses) + ordinary_loss, g.logits[:n], q
+
+    def _ordinary_terms(self, sp_train: Batch, cp: Batch) -> float:
+        """Backward of ``beta * mean_cp L_replay + alpha * mean_sp distillation`` (one forward over both
+        draws); its gradient lands in ``.grad`` first. Returns its value (0 when both draws are empty)."""
+        n_sp, n_cp = (batch_size(sp_train) if sp_train else 0), (batch_size(cp) if cp else 0)
+        if n_sp + n_cp == 0:
+            return 0.0
+        both = concat(*[b for b in (cp, sp_train) if b])
+        logits = self.model(both)
+        term = logits.new_zeros(())
+        if n_cp:
+            term = term + self.beta * self.replay_loss(logits[:n_cp], cp).mean()
+        if n_sp:
+            term = term + self.alpha * distillation_error(logits[n_cp:], sp_train[LOGITS_INIT]).mean()
+        term.backward()
+        return float(term.detach())
 
     def _plain_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
@@ -138,11 +139,11 @@ class H2C(Learner):
             loss = loss + self.alpha * self.replay_loss(self.model(replay), replay).mean()
         if cp:
             loss = loss + self.beta * self.replay_loss(self.model(cp), cp).mean()
-        q = torch.ones(batch_size(batch))
+        q = torch.ones(batch_size(batch))  # unused: no separation buffer to offer it to
         if self.separation is not None:
             new_grads = per_sample_grads(self.model, self.loss_fn, batch).grads
             memory_grads = (
-                per_sample_grads(self.model, self.replay_loss, select(sp, slice(0, n_compare))).grads
+                per_sample_grads(self.model, self.loss_fn, select(sp, slice(0, n_compare))).grads
                 if n_compare
                 else new_grads[:0]
             )

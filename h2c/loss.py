@@ -14,8 +14,6 @@ from h2c.interface import Batch, LossFn
 
 #: Memory key holding the model's logits at insertion time (float, same shape as the logits).
 LOGITS_INIT = "logits_init"
-#: Key of the per-sample weight of the distillation term in :func:`mixed_loss` (float [N]).
-REPLAY_WEIGHT = "replay_weight"
 
 
 def distillation_error(logits: Tensor, logits_init: Tensor) -> Tensor:
@@ -31,12 +29,3 @@ def replay_loss(loss_fn: LossFn) -> LossFn:
 
     return fn
 
-
-def mixed_loss(loss_fn: LossFn) -> LossFn:
-    """Per-sample ``loss_fn + batch[REPLAY_WEIGHT] * distillation_error``: one loss for a batch mixing
-    new samples (weight 0: task loss only) and memory samples (weight 1: :func:`replay_loss`)."""
-
-    def fn(logits: Tensor, batch: Batch) -> Tensor:
-        return loss_fn(logits, batch) + batch[REPLAY_WEIGHT] * distillation_error(logits, batch[LOGITS_INIT])
-
-    return fn

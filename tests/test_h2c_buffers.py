@@ -52,7 +52,7 @@ def test_separation_scores_use_max_cosine_over_all_compared() -> None:
     # 45 degrees to the first two -> 1 + cos(45)
     assert torch.allclose(q, torch.tensor([2.0, 1.0, 1.0 + 2**-0.5]))
     assert torch.allclose(separation_scores(-torch.ones(1, 8), torch.ones(3, 8)), torch.zeros(1), atol=1e-6)
-    assert torch.equal(separation_scores(new, mem[:0]), torch.ones(3))
+    assert torch.equal(separation_scores(new, mem[:0]), torch.full((3,), 0.1))  # Algorithm 1's first score
 
 
 def full_buffer(scores: list[float], seed: int = 0) -> SeparationBuffer:

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 import h2c.learner
 from h2c.buffers import separation_scores
-from h2c.grads import flat_grad
+from h2c.grads import flat_grad, per_sample_grads
 from h2c.interface import select
 from h2c.learner import H2C
 from h2c.loss import LOGITS_INIT, distillation_error, replay_loss
@@ -160,6 +160,41 @@ def test_scores_compare_against_b_distinct_memory_samples(monkeypatch: pytest.Mo
     assert [g.shape[0] for g in compared] == [0, 8, 8, 8]  # empty memory, then B = 8 (> replay_batch)
     for g in compared[1:]:
         assert torch.cdist(g, g).add(torch.eye(8) * 1e9).min() > 0  # pairwise distinct samples
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_new_and_memory_samples_are_scored_with_the_task_loss(monkeypatch: pytest.MonkeyPatch, fused: bool) -> None:
+    """Algorithm 1: one loss l for the new sample's gradient and the memory samples' (not the replay loss)."""
+    got: list[Tensor] = []
+
+    def spy(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
+        got.append(separation_scores(new_grads, memory_grads))
+        return got[-1]
+
+    learner = make(8, fused=fused)
+    run(learner, range(1, 4))  # stored logits_init now differ from the model's logits
+    batch = fake_batch(8, 9)
+    state = learner.generator.get_state()
+    model = copy.deepcopy(learner.model)
+    drawn, _, n_compare = learner.separation.draw(learner.replay_batch)
+    compared = select(learner.separation.get(drawn), slice(0, n_compare))
+    new_grads = per_sample_grads(model, task_loss, batch).grads
+    want = separation_scores(new_grads, per_sample_grads(model, task_loss, compared).grads)
+    with_replay_loss = separation_scores(new_grads, per_sample_grads(model, replay_loss(task_loss), compared).grads)
+    assert not torch.allclose(want, with_replay_loss, atol=1e-4)  # the check can tell the two losses apart
+    learner.generator.set_state(state)
+    monkeypatch.setattr(h2c.learner, "separation_scores", spy)
+    learner.observe(batch)
+    assert len(got) == 1 and torch.allclose(got[0], want, atol=1e-5)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_samples_scored_against_an_empty_buffer_get_the_first_score(fused: bool) -> None:
+    learner = make(9, fused=fused)
+    learner.observe(fake_batch(8, 1))  # M_sp was empty: nothing to compare with
+    assert torch.equal(learner.separation.scores[:8], torch.full((8,), 0.1))
+    learner.observe(fake_batch(8, 2))
+    assert not torch.allclose(learner.separation.scores[8:10], torch.full((2,), 0.1))
 
 
 def test_stored_items_are_the_batch_with_pre_step_logits() -> None:

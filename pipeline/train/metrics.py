@@ -51,6 +51,11 @@ def miss_box(endpoints: Tensor, target: Tensor, speed_final: Tensor, heading_fin
     endpoint ``heading_final`` ``[N]`` (rad, local math angle), with half-length
     :func:`box_half_length` of ``speed_final`` ``[N]`` (m/s, speed at frame 40) along that heading and
     half-width 1 m across it. Points on the boundary count as inside.
+
+    MR is the share of *samples* that miss, a sample missing when none of its W endpoints is
+    inside: the INTERACTION convention and the public code's. The paper writes MR as endpoints
+    outside the box over N x W endpoints, but its own Table III values are consistent only with
+    this per-sample reading.
     """
     d = endpoints - target[:, None, :]  # [N, K, 2]
     cos, sin = torch.cos(heading_final)[:, None], torch.sin(heading_final)[:, None]

@@ -45,9 +45,11 @@ HEATMAP_RES = 0.5  #: heatmap cell size (m)
 HEATMAP_H = round((Y_MAX - Y_MIN) / HEATMAP_RES)  #: 174 rows along y
 HEATMAP_W = round((X_MAX - X_MIN) / HEATMAP_RES)  #: 92 columns along x
 
-# -- paper constants --------------------------------------------------------------------------------
-FOCAL_ALPHA = 2.0  #: CornerNet focal exponent on the prediction
-FOCAL_BETA = 4.0  #: CornerNet penalty-reduction exponent on (1 - Gaussian)
+# -- predictor constants ---------------------------------------------------------------------------
+# The focal-loss constants are CornerNet's (Law & Deng, 2018): the paper gives none, and the public
+# code uses a different focal loss (alpha = 0.25, gamma = 2).
+FOCAL_ALPHA = 2.0  #: CornerNet focal exponent on the prediction (not from the paper)
+FOCAL_BETA = 4.0  #: CornerNet penalty-reduction exponent on (1 - Gaussian) (not from the paper)
 HEATMAP_SIGMA = 0.6  #: std of the ground-truth Gaussian (m)
 N_ENDPOINTS = 6  #: endpoints drawn from the heatmap (W in the paper)
 NMS_WINDOW = 7  #: side of the square suppressed around each endpoint (cells)

@@ -2,7 +2,8 @@
 
 The memory is :class:`h2c.buffers.SeparationBuffer` (paper Algorithm 1, GSS-greedy): each new
 sample is scored q = 1 + max cosine similarity between its task-loss gradient and the
-gradients of B = ``compare`` random memory samples, and admitted by the buffer's rule. Replay
+gradients of B = ``compare`` random memory samples (0.1 while the memory is empty, as
+GSS-greedy), and admitted by the buffer's rule. Replay
 is mixed into the batch: the step minimises the mean task loss over ``concat(new, replay)``.
 
 One ``vmap`` per-sample-gradient pass over ``concat(new, memory draw)`` yields both the
