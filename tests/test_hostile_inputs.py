@@ -45,6 +45,7 @@ from pipeline.train.run import (
     StaleCheckpointError,
     TaskData,
     TrainConfig,
+    check_device,
     load_stream,
     with_sample_ids,
 )
@@ -491,8 +492,8 @@ def test_out_naming_an_existing_file(tmp_path: Path) -> None:
 def test_cuda_device_on_a_cpu_only_torch() -> None:
     with pytest.raises(ParamsError, match=r"train.device is 'cuda' but (this torch is built without CUDA|no CUDA GPU "
                                           r"is visible).*use 'auto' or 'cpu'"):
-        train_stage._check_device("cuda")
-    train_stage._check_device("cpu")
+        check_device("cuda")
+    assert check_device("cpu") == torch.device("cpu")
 
 
 @pytest.mark.parametrize(("value", "expected"), [

@@ -82,6 +82,17 @@ def test_snapshots_hold_the_model_after_the_asked_rows(tmp_path: Path) -> None:
     model.load_state_dict(state)  # loads into a fresh predictor of the run's configuration
 
 
+def test_snapshot_files_are_byte_identical_for_the_same_seed(tmp_path: Path) -> None:
+    """DVC caches the snapshots: the same run must give the same bytes, not only equal weights."""
+    for name in ("a", "b"):
+        run = make_run(tmp_path / name)
+        run.snapshots = frozenset({1, 2})
+        run.execute()
+    for row in (1, 2):
+        a, b = ((tmp_path / name / "snapshots" / f"model_T{row}.pt").read_bytes() for name in ("a", "b"))
+        assert a == b
+
+
 def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     summary = make_run(tmp_path).execute()
     assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "buffer.json", "run.json", "checkpoint.pt"}
@@ -290,11 +301,15 @@ def test_train_params_errors_name_the_key(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"missing key 'methods.h2c.replay_batch'"):
         TrainConfig.from_params(params, "h2c")
     params["methods"]["der"]["aplha"] = 1.0
-    with pytest.raises(ValueError, match=r"unknown key methods.der.aplha \(did you mean 'alpha'\?\)"):
+    with pytest.raises(ValueError, match=r"unknown key methods.der.aplha \(did you mean methods.der.alpha\?\)"):
         TrainConfig.from_params(params, "der")
+    # a misspelt key is named as such (not as the missing key it was meant to be), with the file read
+    typo = {**params, "train": {**{k: v for k, v in protocol.items() if k != "lr"}, "lerning_rate": 1e-3}}
+    with pytest.raises(ValueError, match=r"^exp.yaml: unknown key train.lerning_rate; train takes: runs_dir, lr"):
+        TrainConfig.from_params(typo, "vanilla", source="exp.yaml")
     with pytest.raises(ValueError, match=r"missing key 'methods.gss'"):
         TrainConfig.from_params(params, "gss")
-    with pytest.raises(ValueError, match=r"train.batch_size must be a positive integer, got 0"):
+    with pytest.raises(ValueError, match=r"train.batch_size is 0; expected an integer >= 1"):
         TrainConfig.from_params({**params, "train": {**protocol, "batch_size": 0}}, "vanilla")
     with pytest.raises(ValueError, match=r"train.device 'gpu0'"):
         Run("der", 0, 4, fake_stream(1), dataclasses.replace(CFG, device="gpu0"), tmp_path, lambda: HeatmapPredictor(MODEL, C))

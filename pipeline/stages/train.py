@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import clean_errors
-from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters, resolve_device
+from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
 from pipeline.params import ParamsError, get, load_params
 from pipeline.train.run import (
     CHECKPOINT,
@@ -31,28 +31,12 @@ from pipeline.train.run import (
 from pipeline.tasks import TASKS
 
 
-def _check_device(name: str) -> None:
-    """``train.device`` must name a device this torch can use (a CPU-only torch has no CUDA)."""
-    try:
-        device = resolve_device(name)
-    except (RuntimeError, ValueError, TypeError):
-        raise ParamsError(f"params.yaml: train.device {name!r} is not a device (auto, cpu, cuda[:i])") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
-            raise ParamsError(f"params.yaml: train.device is {name!r} but {why} (torch {torch.__version__}); "
-                              "use 'auto' or 'cpu'")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ParamsError(f"params.yaml: train.device is {name!r} but only {torch.cuda.device_count()} CUDA "
-                              f"device(s) are visible (cuda:0..cuda:{torch.cuda.device_count() - 1})")
-
-
-def _snapshot_rows(params: dict[str, Any]) -> tuple[int, ...]:
+def _snapshot_rows(params: dict[str, Any], source: str) -> tuple[int, ...]:
     """``train.snapshots``: the rows (1-based task counts) after which the model's weights are kept."""
     rows = params.get("train", {}).get("snapshots", [])
     if not isinstance(rows, list) or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= len(TASKS)
                                              for k in rows):
-        raise ParamsError(f"params.yaml: train.snapshots must be a list of task counts in 1..{len(TASKS)}, got {rows!r}")
+        raise ParamsError(f"{source}: train.snapshots must be a list of task counts in 1..{len(TASKS)}, got {rows!r}")
     return tuple(rows)
 
 
@@ -76,8 +60,7 @@ def main(
     """
     check_method(method, buffer_size)
     p = load_params(params)
-    cfg = TrainConfig.from_params(p, method)
-    _check_device(cfg.device)
+    cfg = TrainConfig.from_params(p, method, source=str(params))  # checks train.device too
     model_cfg = ModelConfig.from_params(p)
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]
@@ -88,7 +71,7 @@ def main(
         "data": {"samples_dir": str(get(p, "data.samples_dir"))},
         "model": {**model_cfg.as_dict(), "parameters": n_parameters},
     }
-    snapshots = _snapshot_rows(p)
+    snapshots = _snapshot_rows(p, str(params))
 
     def run() -> Run:
         return Run(

@@ -39,7 +39,7 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
 from __future__ import annotations
 
 import contextlib
-import difflib
+import io
 import math
 import os
 import platform
@@ -63,7 +63,7 @@ from pipeline.io import atomic_path, write_json
 from pipeline.train.learners import MEMORY_FREE, METHODS, SETTINGS, make_learner
 from pipeline.data.loader import SampleFileError, load_samples
 from pipeline.train.model import resolve_device, task_loss
-from pipeline.params import ParamsError, get
+from pipeline.params import ParamsError, check_keys, get, number
 from pipeline.progress import progress_bar
 from pipeline.tasks import GROUPS, TASKS, Task
 
@@ -116,45 +116,61 @@ class TrainConfig:
     threads: int
 
     @classmethod
-    def from_params(cls, params: dict[str, Any], method: str) -> TrainConfig:
-        """The protocol from ``train.*`` and ``method``'s settings from ``methods.<method>.*`` (names the bad key)."""
+    def from_params(cls, params: dict[str, Any], method: str, source: str = "params.yaml") -> TrainConfig:
+        """The protocol from ``train.*`` and ``method``'s settings from ``methods.<method>.*``.
+
+        A bad key is a :class:`ParamsError` naming ``source`` and the key: unknown keys first (with a
+        did-you-mean), then missing ones, then values (types and ranges; ``train.device`` must be a
+        device this torch can use).
+        """
         if method not in SETTINGS:
             raise ParamsError(f"unknown method {method!r}; known methods: {', '.join(SETTINGS)}")
-        protocol = ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads")
-        values: dict[str, Any] = {name: get(params, f"train.{name}") for name in protocol}
-        for key in get(params, "train"):
-            if key not in TRAIN_KEYS:
-                hint = difflib.get_close_matches(str(key), TRAIN_KEYS, n=1)
-                raise ParamsError(
-                    f"params.yaml: unknown key train.{key}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
-                    + f"; known: {', '.join(TRAIN_KEYS)}"
-                )
+        check_keys(get(params, "train", source), TRAIN_KEYS, "train", source)
         # a method without settings (vanilla, joint) may omit its entry
-        entry = get(params, f"methods.{method}") if SETTINGS[method] else (params.get("methods") or {}).get(method)
-        entry = entry or {}
-        if not isinstance(entry, dict):
-            raise ParamsError(f"params.yaml: methods.{method} must be a mapping of settings, got {entry!r}")
-        for key in entry:
-            if key not in SETTINGS[method]:
-                hint = difflib.get_close_matches(str(key), SETTINGS[method], n=1)
-                known = ", ".join(SETTINGS[method]) or "none"
-                raise ParamsError(
-                    f"params.yaml: unknown key methods.{method}.{key}"
-                    + (f" (did you mean {hint[0]!r}?)" if hint else "")
-                    + f"; {method} reads: {known}"
-                )
-        for name in ("alpha", "beta", "compare", "replay_batch"):
-            values[name] = get(params, f"methods.{method}.{name}") if name in SETTINGS[method] else 0
-        for name in ("batch_size", "epochs_per_task", "eval_batch_size", "threads", "compare", "replay_batch"):
-            section = "train" if name in protocol else f"methods.{method}"
-            if name in protocol or name in SETTINGS[method]:
-                if not isinstance(values[name], int) or isinstance(values[name], bool) or values[name] < 1:
-                    raise ParamsError(f"params.yaml: {section}.{name} must be a positive integer, got {values[name]!r}")
-        for name in ("lr", "alpha", "beta"):
-            section = "train" if name in protocol else f"methods.{method}"
-            if not isinstance(values[name], (int, float)) or isinstance(values[name], bool) or values[name] < 0:
-                raise ParamsError(f"params.yaml: {section}.{name} must be a non-negative number, got {values[name]!r}")
+        entry = params.get("methods", {}).get(method) if isinstance(params.get("methods"), dict) else None
+        if entry is None and SETTINGS[method]:
+            get(params, f"methods.{method}", source)  # raises: missing key
+        check_keys(entry or {}, SETTINGS[method], f"methods.{method}", source)
+        protocol = ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads")
+        raw = {name: get(params, f"train.{name}", source) for name in protocol}
+        raw |= {name: get(params, f"methods.{method}.{name}", source) for name in SETTINGS[method]}
+        values: dict[str, Any] = {"alpha": 0, "beta": 0, "compare": 0, "replay_batch": 0}  # unread settings: 0
+        for name, value in raw.items():
+            key = f"train.{name}" if name in protocol else f"methods.{method}.{name}"
+            if name == "device":
+                check_device(value, source)
+                values[name] = value
+            elif name in ("lr", "alpha", "beta"):
+                values[name] = number(value, key, low=0.0, source=source)
+            else:
+                values[name] = number(value, key, integer=True, low=1, source=source)
         return cls(**values)
+
+
+def check_device(name: Any, source: str = "params.yaml") -> torch.device:
+    """The torch device ``train.device`` names (auto, cpu, cuda[:i]), checked usable by this torch."""
+    try:
+        device = resolve_device(str(name))
+    except (RuntimeError, ValueError, TypeError):
+        raise ParamsError(f"{source}: train.device {name!r} is not a device (auto, cpu, cuda[:i])") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise ParamsError(f"{source}: train.device is {name!r} but {why} (torch {torch.__version__}); "
+                              "use 'auto' or 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ParamsError(f"{source}: train.device is {name!r} but only {torch.cuda.device_count()} CUDA "
+                              f"device(s) are visible (cuda:0..cuda:{torch.cuda.device_count() - 1})")
+    return device
+
+
+def save_tensors(obj: Any, path: Path) -> None:
+    """``torch.save`` of ``obj`` to ``path``, atomically. Serialised in memory first: ``torch.save`` names
+    the archive after the file it writes, and the temporary name is random (the bytes would differ)."""
+    data = io.BytesIO()
+    torch.save(obj, data)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data.getvalue())
 
 
 @dataclass
@@ -364,10 +380,7 @@ class Run:
         self.params = params or {}
         self.show_progress = progress
         self.snapshots = frozenset(snapshots)
-        try:
-            self.device = resolve_device(cfg.device)
-        except RuntimeError:
-            raise ParamsError(f"params.yaml: train.device {cfg.device!r} is not a device (auto, cpu, cuda[:i])") from None
+        self.device = check_device(cfg.device)
         self.n = len(stream)
         self.units = _units(method, seed, self.n)
         self.identity = {
@@ -518,10 +531,9 @@ class Run:
                 self.wall.append({"train_s": t1 - t0, "eval_s": time.perf_counter() - t1})
                 self.composition.append(self._composition(learner, unit.row))
                 if unit.row + 1 in self.snapshots:
-                    with atomic_path(self.out_dir / SNAPSHOT_DIR / f"model_T{unit.row + 1}.pt") as tmp:
-                        torch.save({name: t.detach().cpu() for name, t in learner.model.state_dict().items()}, tmp)
-                with atomic_path(self.out_dir / CHECKPOINT) as tmp:
-                    torch.save(self._checkpoint_state(learner, k + 1), tmp)
+                    weights = {name: t.detach().cpu() for name, t in learner.model.state_dict().items()}
+                    save_tensors(weights, self.out_dir / SNAPSHOT_DIR / f"model_T{unit.row + 1}.pt")
+                save_tensors(self._checkpoint_state(learner, k + 1), self.out_dir / CHECKPOINT)
                 summary = self._write_outputs(k + 1, env)
         return summary
 
