@@ -9,6 +9,7 @@ from rich.console import Console
 from pipeline.errors import clean_errors
 from pipeline.profiles import apply_profile
 from pipeline.stages import aggregate, preprocess, reference, simulate, train
+from pipeline.sweep import cli as sweep_cli
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Stages of the H2C reproduction pipeline.")
 app.command("simulate", help="Write INTERACTION-format tracks on the real maps.")(simulate.main)
@@ -16,6 +17,8 @@ app.command("preprocess", help="Turn tracks and maps into Parquet samples.")(pre
 app.command("train", help="Run one (method, seed, buffer size) over the task stream.")(train.main)
 app.command("reference", help="Evaluate the non-learning reference predictors on every task's test set.")(reference.main)
 app.command("aggregate", help="Aggregate the runs into reports/ (tables, plots, figures).")(aggregate.main)
+app.command("sweep", help="Every stale training stage at once on Dask workers (local, or --address of a cluster), "
+                          "each recorded in dvc.lock.")(sweep_cli.main)
 
 
 @app.command("profile", help="Switch params.yaml to a named profile of profiles/ (default, paper).")

@@ -1,0 +1,115 @@
+"""Wall time of the training runs: `h2c-stage sweep` on local Dask workers against sequential `dvc repro`.
+
+    python benchmarks/bench_sweep.py                      # every run of the default profile, 2 workers (about 1 h)
+    python benchmarks/bench_sweep.py --seeds 0            # only the runs of seed 0 (a third of the stages)
+    python benchmarks/bench_sweep.py --tiny               # tiny params (as the tests): checks the benchmark itself
+    python benchmarks/bench_sweep.py --fresh-clone        # also: `make repro` in a fresh clone (set-up included)
+
+Run from the repository root, with the venv active. The repository is cloned (committed state) into a
+temporary directory; its upstream stages (simulate, preprocess, reference) run once by `dvc repro`, then two
+copies of that clone time the same training stages: `dvc repro <stages>` (one after another) and
+`h2c-stage sweep --workers N --stages <stages>`; their metrics.json must be equal. Nothing here is a test:
+the numbers go into the README.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+import yaml
+
+SHORTS = ["MA", "FT", "LN", "ZS2", "OF", "EP0", "GL", "ZS0"]
+
+
+def _env() -> dict[str, str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env.pop("PYTHONPATH", None)
+    return env
+
+
+def _time(cmd: list[str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
+def _tiny(repo: Path) -> None:
+    """The tests' tiny params (tests/test_sweep.py), committed in the clone."""
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["simulate"]["profile"] = "tiny"
+    params["simulate"]["profiles"] = {"tiny": {"train_samples": {s: 24 for s in SHORTS}, "val_cases": {s: 5 for s in SHORTS}}}
+    params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
+    params["train"]["snapshots"] = [1, 8]
+    params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
+                       "extra_methods": ["er"]}
+    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    subprocess.run(["git", "-c", "user.email=bench@example.com", "-c", "user.name=bench", "commit", "-qam", "tiny"],
+                   cwd=repo, check=True)
+
+
+def main(workers: int = typer.Option(2, help="Local Dask worker processes of the sweep."),
+         seeds: Optional[list[int]] = typer.Option(None, "--seeds", help="Only the runs of these seeds (repeatable)."),
+         tiny: bool = typer.Option(False, "--tiny", help="Tiny params (minutes): checks the benchmark, times nothing useful."),
+         fresh_clone: bool = typer.Option(False, "--fresh-clone", help="Also time `make repro` in a fresh clone."),
+         keep: Optional[Path] = typer.Option(None, "--keep", help="Work in this directory and keep it (default: a temporary one).")) -> None:
+    sys.path.insert(0, str(Path.cwd()))
+    from pipeline.sweep.stale import load_stages
+
+    root = Path.cwd()
+    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="bench_sweep_"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        base = work / "base"
+        subprocess.run(["git", "clone", "-q", str(root), str(base)], check=True)
+        if tiny:
+            _tiny(base)
+        specs, upstream = load_stages(base)
+        if seeds:
+            specs = [s for s in specs if any(s.name.endswith(f"-{seed}") for seed in seeds)]
+        names = [s.name for s in specs]
+        upstream_s = _time(["dvc", "repro", *upstream], base)
+        print(f"upstream stages ({len(upstream)}: simulate, preprocess, reference), dvc repro: {upstream_s:.1f} s", flush=True)
+        seq, par = work / "sequential", work / "sweep"
+        for d in (seq, par):
+            shutil.copytree(base, d, symlinks=True)
+        seq_s = _time(["dvc", "repro", *names], seq)
+        print(f"{len(names)} training stage(s), sequential dvc repro: {seq_s:.1f} s ({seq_s / 60:.1f} min)", flush=True)
+        par_s = _time(["h2c-stage", "sweep", "--workers", str(workers), *(a for n in names for a in ("--stages", n))], par)
+        print(f"{len(names)} training stage(s), h2c-stage sweep --workers {workers}: {par_s:.1f} s ({par_s / 60:.1f} min)",
+              flush=True)
+        differ = [s.name for s in specs
+                  if json.loads((seq / s.run_dir / "metrics.json").read_text())
+                  != json.loads((par / s.run_dir / "metrics.json").read_text())]
+        print(f"speed-up {seq_s / par_s:.2f}x (target >= 1.8x with 2 workers on 2 cores); metrics.json "
+              + ("equal in every run" if not differ else f"DIFFER in {', '.join(differ)}"), flush=True)
+        left = subprocess.run(["dvc", "status", *names], cwd=par, env=_env(), capture_output=True, text=True).stdout
+        print("dvc status of the swept stages: " + ("up to date" if "changed" not in left else left.strip()), flush=True)
+        if fresh_clone:
+            clone = work / "fresh"
+            subprocess.run(["git", "clone", "-q", str(root), str(clone)], check=True)
+            if tiny:
+                _tiny(clone)
+            setup = _time(["make", "setup"], clone)
+            repro = _time(["make", "repro", f"WORKERS={workers}"], clone)
+            figures = sorted(p.name for p in (clone / "reports" / "figures").glob("*.png"))
+            print(f"fresh clone: set-up {setup / 60:.1f} min, make repro (sweep + dvc repro) {repro / 60:.1f} min, "
+                  f"total {(setup + repro) / 60:.1f} min (target <= 25 min); figures: {', '.join(figures)}", flush=True)
+    finally:
+        if keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    typer.run(main)

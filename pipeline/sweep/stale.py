@@ -1,0 +1,85 @@
+"""The stages of the DVC pipeline, from DVC itself: which are stale, what each one runs and where.
+
+The training stages are the stages whose command runs ``pipeline.stages.train`` (``train@…``,
+``train-extra@…``, ``train-nomem@…`` of dvc.yaml); the upstream stages are the other stages none of
+whose dependencies is (transitively) a training stage (simulate, preprocess, reference: the driver runs
+them first, by ``dvc repro`` of those stages); the rest (aggregate) is left to ``dvc repro``. Staleness is ``dvc status --json``'s answer: no second list of runs.
+"""
+from __future__ import annotations
+
+import contextlib
+import fnmatch
+import json
+import os
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+TRAIN_MODULE = "pipeline.stages.train"
+
+
+class SweepError(RuntimeError):
+    """A DVC operation of the driver failed (the message names the command and its error)."""
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One DVC stage as the sweep runs it: its name, command, working directory, run directory, outputs."""
+
+    name: str
+    cmd: str
+    wdir: str
+    run_dir: str
+    outs: tuple[str, ...]           # non-persistent outputs (removed before a fresh run, as dvc repro does)
+
+    @property
+    def method(self) -> str:
+        words = self.cmd.split()
+        return words[words.index("--method") + 1] if "--method" in words else self.name
+
+
+def dvc(args: list[str], root: Path, check: bool = True) -> subprocess.CompletedProcess[str]:
+    """Run ``dvc ARGS`` in ``root`` (one DVC operation: the driver never runs two at once)."""
+    proc = subprocess.run(["dvc", *args], cwd=root, capture_output=True, text=True)
+    if check and proc.returncode != 0:
+        raise SweepError(f"dvc {' '.join(args)} failed (exit {proc.returncode}):\n{(proc.stderr or proc.stdout).strip()}")
+    return proc
+
+
+def stale_names(root: Path) -> set[str]:
+    """Names of the stages ``dvc status`` reports as changed (or never run)."""
+    out = dvc(["status", "--json"], root).stdout.strip()
+    return set(json.loads(out or "{}"))
+
+
+def load_stages(root: Path) -> tuple[list[StageSpec], list[str]]:
+    """(training stages, upstream stage names) of the pipeline in ``root``, in dvc.yaml order."""
+    import networkx as nx
+    from dvc.repo import Repo
+
+    root = Path(root).resolve()
+    with contextlib.chdir(root), Repo(str(root)) as repo:  # stage names relative to root's dvc.yaml
+        index = repo.index
+        stages = list(index.stages)
+        graph = index.graph  # edges: stage -> the stages it depends on
+        train = [s for s in stages if s.cmd and TRAIN_MODULE in (s.cmd if isinstance(s.cmd, str) else " ".join(s.cmd))]
+        train_set = set(train)
+        specs = []
+        for s in train:
+            outs = [os.path.relpath(o.fs_path, str(root)) for o in s.outs]
+            run_dir = os.path.commonpath(outs) if len(outs) > 1 else os.path.dirname(outs[0])
+            specs.append(StageSpec(
+                name=s.addressing, cmd=s.cmd if isinstance(s.cmd, str) else " && ".join(s.cmd),
+                wdir=os.path.relpath(s.wdir, str(root)), run_dir=run_dir,
+                outs=tuple(os.path.relpath(o.fs_path, str(root)) for o in s.outs if not o.persist),
+            ))
+        upstream = [s.addressing for s in stages
+                    if s not in train_set and s.cmd and not (set(nx.descendants(graph, s)) & train_set)]
+    return specs, upstream
+
+
+def select(specs: list[StageSpec], patterns: list[str] | None) -> list[StageSpec]:
+    """The specs whose stage name matches one of the glob ``patterns`` (all when none are given)."""
+    if not patterns:
+        return specs
+    return [s for s in specs if any(fnmatch.fnmatchcase(s.name, p) for p in patterns)]
