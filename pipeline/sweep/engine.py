@@ -284,12 +284,16 @@ class Driver:
         self.worker_root = worker_root or str(root.resolve())
         self.sweep_id = uuid.uuid4().hex[:12]
         self.outcomes = {s.name: Outcome(s.name, log=str(Path(s.run_dir) / LOG)) for s in specs}
+        self.estimate = getattr(view, "estimate", None)  # StageSpec -> seconds (from run.json), or None
 
     def run(self, poll_s: float = 0.5) -> dict[str, Outcome]:
         futures = {}
+        # the longest runs first (priority: the estimated wall time), so that the last ones to finish are short
         for s in self.specs:
+            priority = int(self.estimate(s) or 0) if self.estimate is not None else 0
             future = self.client.submit(run_stage, asdict(s), self.worker_root, self.sweep_id, self.runs_per_gpu,
-                                        self.use_gpu, key=f"sweep-{s.name}-{self.sweep_id}", pure=False, retries=0)
+                                        self.use_gpu, key=f"sweep-{s.name}-{self.sweep_id}", pure=False, retries=0,
+                                        priority=priority)
             futures[future] = s
         pending = set(futures)
         while pending:
@@ -297,34 +301,48 @@ class Driver:
             pending -= done
             if not done:
                 time.sleep(poll_s)
-            for future in done:
-                self._finish(futures[future], future)
+            finished = [s for s in (self._result(futures[f], f) for f in done) if s is not None]
+            if finished:
+                self._commit(finished)
             if self.view is not None:
                 self.view.refresh(self.outcomes)
         return self.outcomes
 
-    def _finish(self, s: StageSpec, future: Any) -> None:
+    def _result(self, s: StageSpec, future: Any) -> StageSpec | None:
+        """The spec when its run succeeded (to commit); else the outcome becomes failed and None."""
         out = self.outcomes[s.name]
         try:
             result = future.result()
         except Exception as exc:  # KilledWorker (its workers died too often), a lost scheduler, ...
             out.state, out.error = "failed", [f"{type(exc).__name__}: {exc}"] + log_tail(self.root / out.log, 4)
             self._event(out, "failed")
-            return
+            return None
         out.wall_s, out.device = result["wall_s"], result["device"]
         if result["rc"] != 0:
             out.state, out.error = "failed", [f"exit {result['rc']}"] + list(result["tail"])
             self._event(out, "failed")
+            return None
+        return s
+
+    def _commit(self, specs: list[StageSpec]) -> None:
+        """``dvc commit -f`` of the finished stages: one DVC call for all of them, one each if that fails."""
+        names = [s.name for s in specs]
+        if len(names) > 1 and dvc(["commit", "-f", "-q", *names], self.root, check=False).returncode == 0:
+            for name in names:
+                self.outcomes[name].state = "done"
+                self._event(self.outcomes[name], "done")
             return
-        commit = dvc(["commit", "-f", "-q", s.name], self.root, check=False)
-        if commit.returncode != 0:
-            out.state = "failed"
-            out.error = [f"dvc commit -f {s.name} failed (exit {commit.returncode})",
-                         *(commit.stderr or commit.stdout).strip().splitlines()[-4:]]
-            self._event(out, "failed")
-            return
-        out.state = "done"
-        self._event(out, "done")
+        for name in names:
+            out = self.outcomes[name]
+            commit = dvc(["commit", "-f", "-q", name], self.root, check=False)
+            if commit.returncode != 0:
+                out.state = "failed"
+                out.error = [f"dvc commit -f {name} failed (exit {commit.returncode})",
+                             *(commit.stderr or commit.stdout).strip().splitlines()[-4:]]
+                self._event(out, "failed")
+            else:
+                out.state = "done"
+                self._event(out, "done")
 
     def _event(self, out: Outcome, what: str) -> None:
         if self.view is not None:

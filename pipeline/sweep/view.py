@@ -82,6 +82,10 @@ class SweepView:
         values = self.estimates.get(method) or [v for vs in self.estimates.values() for v in vs]
         return statistics.fmean(values) if values else None
 
+    def estimate(self, spec: StageSpec) -> float | None:
+        """Estimated wall time of a run (seconds): the mean recorded one of its method's runs, else of all."""
+        return self._estimate(spec.method)
+
     def eta_s(self, outcomes: dict[str, Outcome], running: dict[str, float]) -> float | None:
         left = 0.0
         for name, out in outcomes.items():
