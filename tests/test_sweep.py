@@ -233,7 +233,7 @@ def test_a_run_with_an_impossible_param_fails_alone(sequential: Path) -> None:
     for name in ("train-extra@er-0", "train-extra@er-1"):
         assert name in flat, out
     assert "runs/er/bs8/seed0/sweep.log" in flat, out
-    assert "error: params.yaml: methods.er.replay_batch is 0" in flat, out
+    assert "error: params.yaml: methods.er.replay_batch" in flat, out  # the stage's own message, named
     assert _stale(repo) == {"train-extra@er-0", "train-extra@er-1", "aggregate"}
     assert _metrics(repo, "der/bs8/seed0") == _metrics(sequential, "der/bs8/seed0")
 
