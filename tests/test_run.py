@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pyarrow as pa
@@ -143,6 +144,38 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path, method: str, mon
     make_run(tmp_path / "resumed", method).execute()
     for name in ("metrics.json", "buffer.json"):
         assert (tmp_path / "full" / name).read_text() == (tmp_path / "resumed" / name).read_text()
+
+
+def test_resume_restores_the_snapshots_dvc_removed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``dvc repro`` deletes a killed stage's snapshots/ before rerunning it: the resumed run rewrites
+    the snapshots of the tasks done before the kill, byte for byte; a fresh start drops stale files."""
+    def run_in(out: Path) -> Run:
+        run = make_run(out, stream=fake_stream(3))
+        run.snapshots = frozenset({1, 3})
+        return run
+
+    run_in(tmp_path / "full").execute()
+    original = Run._evaluate
+
+    def killed_in_task_2(self: Run, model: torch.nn.Module, row: int) -> None:
+        if row == 1:
+            raise KeyboardInterrupt
+        original(self, model, row)
+
+    monkeypatch.setattr(Run, "_evaluate", killed_in_task_2)
+    with pytest.raises(KeyboardInterrupt):
+        run_in(tmp_path / "resumed").execute()
+    monkeypatch.setattr(Run, "_evaluate", original)
+    shutil.rmtree(tmp_path / "resumed" / "snapshots")  # as dvc repro does before running the stage again
+    run_in(tmp_path / "resumed").execute()
+    for out in ("full", "resumed"):
+        assert sorted(p.name for p in (tmp_path / out / "snapshots").iterdir()) == ["model_T1.pt", "model_T3.pt"]
+    for name in ("model_T1.pt", "model_T3.pt"):
+        assert (tmp_path / "full" / "snapshots" / name).read_bytes() == (tmp_path / "resumed" / "snapshots" / name).read_bytes()
+    (tmp_path / "fresh" / "snapshots").mkdir(parents=True)
+    (tmp_path / "fresh" / "snapshots" / "model_T2.pt").write_bytes(b"another configuration's")
+    run_in(tmp_path / "fresh").execute()
+    assert sorted(p.name for p in (tmp_path / "fresh" / "snapshots").iterdir()) == ["model_T1.pt", "model_T3.pt"]
 
 
 def test_a_longer_stream_extends_a_shorter_run(tmp_path: Path) -> None:

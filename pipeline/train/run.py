@@ -33,8 +33,12 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
 * ``snapshots/model_T<k>.pt``: the model's weights after row k (1-based) of the matrices, for
   each k of the ``snapshots`` argument (params ``train.snapshots``; the case-study figure's);
 * ``checkpoint.pt``: model, optimiser, learner buffers and generator, torch RNG states, R so
-  far, the tasks done. A run restarted on the same directory resumes after its last
-  checkpoint and ends with exactly the numbers of an uninterrupted run (on the CPU).
+  far, the tasks done, the snapshot weights kept so far. A run restarted on the same directory
+  resumes after its last checkpoint and ends with exactly the numbers of an uninterrupted run
+  (on the CPU), its snapshots included: ``dvc repro`` deletes a stage's outputs (the
+  ``snapshots/`` folder) before it reruns a killed run, so a resume rewrites the earlier
+  snapshots from the checkpoint (the same bytes), and a run that starts from task 1 first
+  clears ``snapshots/`` of another configuration's files.
 """
 from __future__ import annotations
 
@@ -43,6 +47,7 @@ import io
 import math
 import os
 import platform
+import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -421,6 +426,7 @@ class Run:
             "R": {name: m.clone() for name, m in self.R.items()},
             "wall_time_s": list(self.wall),
             "composition": list(self.composition),
+            "snapshots": dict(self.snapshot_weights),
         }
 
     def _resume(self, learner: Learner) -> int:
@@ -453,6 +459,10 @@ class Run:
             for row in rows:
                 self.R[name][row, : row + 1] = old[row, : row + 1]
         self.wall, self.composition = list(state["wall_time_s"]), list(state["composition"])
+        for name, weights in state.get("snapshots", {}).items():
+            self.snapshot_weights[name] = weights
+            if not (self.out_dir / SNAPSHOT_DIR / name).is_file():  # removed by dvc repro before the rerun
+                save_tensors(weights, self.out_dir / SNAPSHOT_DIR / name)
         return len(rows)
 
     def _load_checkpoint(self, path: Path) -> dict[str, Any]:
@@ -513,8 +523,11 @@ class Run:
         self.R = {name: torch.full((self.n, self.n), float("nan"), dtype=torch.float64) for name in MATRICES}
         self.wall: list[dict[str, float]] = []
         self.composition: list[dict[str, Any]] = []
+        self.snapshot_weights: dict[str, dict[str, Tensor]] = {}  # file name -> weights, kept in the checkpoint
         learner = self._fresh_learner()
         start = self._resume(learner)
+        if start == 0:
+            shutil.rmtree(self.out_dir / SNAPSHOT_DIR, ignore_errors=True)
         env = environment(self.device)
         summary = self._write_outputs(start, env)
         with progress_bar(disable=not self.show_progress) as progress:
@@ -531,8 +544,9 @@ class Run:
                 self.wall.append({"train_s": t1 - t0, "eval_s": time.perf_counter() - t1})
                 self.composition.append(self._composition(learner, unit.row))
                 if unit.row + 1 in self.snapshots:
-                    weights = {name: t.detach().cpu() for name, t in learner.model.state_dict().items()}
-                    save_tensors(weights, self.out_dir / SNAPSHOT_DIR / f"model_T{unit.row + 1}.pt")
+                    name = f"model_T{unit.row + 1}.pt"
+                    self.snapshot_weights[name] = {k: t.detach().cpu() for k, t in learner.model.state_dict().items()}
+                    save_tensors(self.snapshot_weights[name], self.out_dir / SNAPSHOT_DIR / name)
                 save_tensors(self._checkpoint_state(learner, k + 1), self.out_dir / CHECKPOINT)
                 summary = self._write_outputs(k + 1, env)
         return summary
