@@ -1,0 +1,119 @@
+"""Simulation time and traffic quality of the default profile, old simulator against new.
+
+Runs the simulator of this checkout and, with ``--base``, that of another checkout (e.g. a
+``git worktree add /tmp/sim-base <rev>`` of the revision before a change) for every scenario of a
+``simulate.profiles`` profile, each scenario in a fresh subprocess (so neither import can see the
+other), with the params of this checkout. Prints per scenario and simulator: wall seconds of
+``simulate_scenario`` (train and val; route building included, interpreter start-up and imports
+not), the share of training frames with two overlapping car footprints (oriented boxes at 90 %),
+the yaw rate's p99 and the p99 of its change per frame, and the share of the routing graph's
+entry-exit lanelets that carry traffic (:mod:`pipeline.sim.quality`), then the total time ratio.
+The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
+
+    python benchmarks/bench_simulate.py --base /tmp/sim-base
+    python benchmarks/bench_simulate.py --only GL --only FT
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.params import get, load_params
+from pipeline.tasks import TASKS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Run in a subprocess with the simulator's checkout first on sys.path: simulate one scenario,
+#: write its CSVs, print the wall seconds as JSON.
+_SIMULATE = """
+import json, sys, time
+from pathlib import Path
+from pipeline.data.interaction import write_tracks
+from pipeline.data.maps import load_scenario_map
+from pipeline.sim.simulate import SimConfig, simulate_scenario
+maps_dir, scenario, n_train, n_val, seed, section, out = sys.argv[1:8]
+lmap = load_scenario_map(maps_dir, scenario)
+cfg = SimConfig.from_params(json.loads(section))
+start = time.perf_counter()
+tables = simulate_scenario(lmap, scenario, int(n_train), int(n_val), int(seed), cfg)
+seconds = time.perf_counter() - start
+for split, df in tables.items():
+    write_tracks(df, Path(out) / split / f"{scenario}_{split}.csv", float_precision=3)
+print(json.dumps({"seconds": seconds}))
+"""
+
+
+def _run(checkout: Path, maps_dir: Path, scenario: str, counts: tuple[int, int], seed: int, section: dict, out: Path) -> float:
+    env = dict(os.environ, PYTHONPATH=str(checkout))
+    args = [sys.executable, "-c", _SIMULATE, str(maps_dir), scenario, str(counts[0]), str(counts[1]), str(seed),
+            json.dumps(section), str(out)]
+    res = subprocess.run(args, env=env, cwd=checkout, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise RuntimeError(f"{checkout}: simulating {scenario} failed:\n{res.stderr[-2000:]}")
+    return float(json.loads(res.stdout.strip().splitlines()[-1])["seconds"])
+
+
+def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
+    from pipeline.data.interaction import read_tracks
+    from pipeline.data.maps import load_scenario_map
+    from pipeline.sim.quality import lanelet_coverage, overlap_share, yaw_rate_stats
+
+    df = read_tracks(out / "train" / f"{scenario}_train.csv")
+    stats = yaw_rate_stats(df)
+    return {
+        "overlap": overlap_share(df),
+        "yaw_p99": stats["yaw_rate_p99"],
+        "yaw_change_p99": stats["yaw_change_p99"],
+        "coverage": float(lanelet_coverage(df, load_scenario_map(maps_dir, scenario), scenario)["share"]),
+    }
+
+
+def main(
+    base: Optional[Path] = typer.Option(None, "--base", help="Checkout of the old simulator to compare with."),
+    profile: str = typer.Option("default", "--profile", help="simulate.profiles entry."),
+    only: Optional[list[str]] = typer.Option(None, "--only", help="Task short names (default: all)."),
+    keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the CSVs under this folder."),
+    params: Path = typer.Option(ROOT / "params.yaml", "--params", help="Parameters file."),
+) -> None:
+    """Time and score the simulator(s) on every scenario of ``profile``."""
+    p = load_params(params)
+    section = {k: v for k, v in get(p, "simulate").items() if k not in ("out_dir", "seed", "profile", "profiles")}
+    counts = get(p, f"simulate.profiles.{profile}")
+    seed = int(get(p, "simulate.seed"))
+    maps_dir = (ROOT / get(p, "data.maps_dir")).resolve()
+    tasks = [t for t in TASKS if not only or t.short in only]
+    sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
+    console = Console()
+    table = Table("task", *[f"{label} {col}" for label, _ in sims for col in ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %")])
+    totals = {label: 0.0 for label, _ in sims}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = keep or Path(tmp)
+        for t in tasks:
+            cells = []
+            for label, checkout in sims:
+                out = root / label
+                n = (int(counts["train_samples"][t.short]), int(counts["val_cases"][t.short]))
+                seconds = _run(checkout, maps_dir, t.scenario, n, seed, section, out)
+                totals[label] += seconds
+                q = _quality(out, maps_dir, t.scenario)
+                cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",
+                          f"{100 * q['coverage']:.0f}"]
+            table.add_row(t.short, *cells)
+            console.print(f"{t.short} done", highlight=False)
+    console.print(table)
+    console.print(", ".join(f"{label}: {s:.1f} s" for label, s in totals.items()), highlight=False)
+    if base:
+        console.print(f"new / old simulation time: {totals['new'] / max(totals['old'], 1e-9):.2f}", highlight=False)
+
+
+if __name__ == "__main__":
+    typer.run(main)

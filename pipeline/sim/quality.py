@@ -1,0 +1,175 @@
+"""Quality measures of INTERACTION-format tracks (simulated or real), shared by tests and benchmarks.
+
+* :func:`overlap_share`: share of frames (case, frame) in which two cars' oriented footprints
+  overlap (separating-axis test on boxes shrunk to ``shrink`` of length and width);
+* :func:`yaw_rate_stats`: percentiles of the yaw rate and of its frame-to-frame change;
+* :func:`lanelet_coverage`: which lanelets on an entry-exit route of the routing graph carry traffic.
+
+Input frames have the INTERACTION columns (``case_id, track_id, frame_id, x, y, vx, vy, psi_rad,
+length, width``; map frame, metres, m/s, radians, frames 0.1 s apart).
+"""
+from __future__ import annotations
+
+import lanelet2
+import numpy as np
+import polars as pl
+from matplotlib.path import Path as MplPath
+
+from pipeline.sim.routes import DIRECTION_SPLIT, vehicle_rules
+
+FRAME_DT = 0.1  #: INTERACTION frame interval (s)
+
+
+def _frame_groups(df: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray, np.ndarray]:
+    """Rows sorted by (case, frame, track) and the index pairs (i < j) of rows in the same frame."""
+    d = df.sort("case_id", "frame_id", "track_id")
+    key = d.select(pl.struct("case_id", "frame_id").rank("dense")).to_series().to_numpy().astype(np.int64)
+    start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    size = np.diff(np.append(start, len(key)))
+    # For each row: the rows after it in its frame.
+    row_size = np.repeat(size, size)
+    row_pos = np.arange(len(key)) - np.repeat(start, size)
+    after = row_size - row_pos - 1
+    ii = np.repeat(np.arange(len(key)), after)
+    jj = ii + 1 + (np.arange(len(ii)) - np.repeat(np.cumsum(after) - after, after))
+    return d, ii, jj
+
+
+def boxes_overlap(
+    c1: np.ndarray, psi1: np.ndarray, half1: np.ndarray, c2: np.ndarray, psi2: np.ndarray, half2: np.ndarray
+) -> np.ndarray:
+    """Separating-axis test of oriented boxes, vectorised over pairs.
+
+    ``c*`` [N, 2] centres (m), ``psi*`` [N] headings (rad), ``half*`` [N, 2] half length and half
+    width (m). Returns [N] bool: the boxes' interiors intersect.
+    """
+    axes1 = np.stack([np.stack([np.cos(psi1), np.sin(psi1)], -1), np.stack([-np.sin(psi1), np.cos(psi1)], -1)], 1)
+    axes2 = np.stack([np.stack([np.cos(psi2), np.sin(psi2)], -1), np.stack([-np.sin(psi2), np.cos(psi2)], -1)], 1)
+    d = c2 - c1
+    separated = np.zeros(len(d), dtype=bool)
+    for axes in (axes1, axes2):
+        for k in range(2):
+            ax = axes[:, k]
+            r1 = half1[:, 0] * np.abs((axes1[:, 0] * ax).sum(-1)) + half1[:, 1] * np.abs((axes1[:, 1] * ax).sum(-1))
+            r2 = half2[:, 0] * np.abs((axes2[:, 0] * ax).sum(-1)) + half2[:, 1] * np.abs((axes2[:, 1] * ax).sum(-1))
+            separated |= np.abs((d * ax).sum(-1)) >= r1 + r2
+    return ~separated
+
+
+def overlapping_frames(df: pl.DataFrame, shrink: float = 0.9) -> pl.DataFrame:
+    """(case_id, frame_id) of every frame with two overlapping car footprints (shrunk by ``shrink``)."""
+    d, ii, jj = _frame_groups(df)
+    xy = d.select("x", "y").to_numpy()
+    psi = d["psi_rad"].to_numpy()
+    half = 0.5 * shrink * d.select("length", "width").to_numpy()
+    hit = boxes_overlap(xy[ii], psi[ii], half[ii], xy[jj], psi[jj], half[jj]) if len(ii) else np.zeros(0, bool)
+    rows = d[ii[hit]].select("case_id", "frame_id").unique(maintain_order=True)
+    return rows
+
+
+def overlap_share(df: pl.DataFrame, shrink: float = 0.9) -> float:
+    """Share of frames (case, frame) holding two cars whose footprints overlap (0..1)."""
+    n_frames = df.select("case_id", "frame_id").n_unique()
+    return len(overlapping_frames(df, shrink)) / max(n_frames, 1)
+
+
+def yaw_rates(df: pl.DataFrame, min_speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw rates (rad/s) between consecutive frames of each track, and their frame-to-frame change
+    (rad/s per frame), over frames where the car moves faster than ``min_speed`` (m/s)."""
+    d = df.sort("case_id", "track_id", "frame_id")
+    track = d.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy()
+    psi = d["psi_rad"].to_numpy()
+    speed = np.hypot(d["vx"].to_numpy(), d["vy"].to_numpy())
+    same = (track[1:] == track[:-1]) & (speed[1:] > min_speed) & (speed[:-1] > min_speed)
+    rate = np.angle(np.exp(1j * np.diff(psi))) / FRAME_DT
+    same2 = same[1:] & same[:-1]
+    change = np.abs(np.diff(rate))[same2]
+    return np.abs(rate[same]), change
+
+
+def yaw_rate_stats(df: pl.DataFrame) -> dict[str, float]:
+    """p50/p99/max of |yaw rate| (deg/s) and p99/max of its frame-to-frame change (deg/s per frame)."""
+    rate, change = yaw_rates(df)
+    deg = np.degrees
+    return {
+        "yaw_rate_p50": float(deg(np.percentile(rate, 50))),
+        "yaw_rate_p99": float(deg(np.percentile(rate, 99))),
+        "yaw_rate_max": float(deg(rate.max())),
+        "yaw_change_p99": float(deg(np.percentile(change, 99))),
+        "yaw_change_max": float(deg(change.max())),
+    }
+
+
+def route_lanelets(lmap: lanelet2.core.LaneletMap, scenario: str) -> list[lanelet2.core.ConstLanelet]:
+    """Lanelets on some entry-to-exit path of the routing graph (lane changes allowed), sorted by
+    id; on the shared ZS map only those of the scenario's travel direction (:data:`DIRECTION_SPLIT`)."""
+    graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
+    lls = sorted(lmap.laneletLayer, key=lambda ll: ll.id)
+    entries = [ll for ll in lls if len(graph.previous(ll)) == 0]
+    exits = [ll for ll in lls if len(graph.following(ll)) == 0]
+    fwd = {ll.id for e in entries for ll in graph.reachableSet(e, 1e9, 0, True)}
+    bwd = {ll.id for x in exits for ll in graph.reachableSetTowards(x, 1e9, 0, True)}
+    keep = [ll for ll in lls if ll.id in fwd and ll.id in bwd]
+    sign = DIRECTION_SPLIT.get(scenario)
+    if sign is not None:
+        keep = [ll for ll in keep if np.sign(np.cos(_mean_heading(ll))) == sign]
+    return keep
+
+
+def _mean_heading(ll: lanelet2.core.ConstLanelet) -> float:
+    c = np.array([(p.x, p.y) for p in ll.centerline])
+    d = np.diff(c, axis=0)
+    return float(np.arctan2(d[:, 1].sum(), d[:, 0].sum()))
+
+
+def lanelet_track_counts(
+    df: pl.DataFrame,
+    lanelets: list[lanelet2.core.ConstLanelet],
+    max_heading_diff: float = np.pi / 4,
+    every: int = 1,
+    min_samples: int = 3,
+) -> dict[int, int]:
+    """Number of distinct tracks per lanelet id that drive on it.
+
+    Every ``every``-th frame of a track is assigned to the lanelet, among those whose polygon holds
+    the car's centre with the heading within ``max_heading_diff`` (rad) of the local centreline
+    direction, whose centreline is nearest (overlapping intersection lanelets go to the one driven).
+    A track counts for a lanelet with at least ``min_samples`` assigned frames."""
+    d = df.filter(pl.col("frame_id") % every == 0)
+    xy = d.select("x", "y").to_numpy()
+    psi = d["psi_rad"].to_numpy()
+    track = d.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy()
+    best_dist = np.full(len(xy), np.inf)
+    best_ll = np.full(len(xy), -1, dtype=np.int64)
+    for k, ll in enumerate(lanelets):
+        poly = np.array([(p.x, p.y) for p in ll.polygon2d()])
+        lo, hi = poly.min(0), poly.max(0)
+        box = np.flatnonzero(((xy >= lo) & (xy <= hi)).all(1))
+        inside = box[MplPath(poly).contains_points(xy[box])]
+        if not len(inside):
+            continue
+        c = np.array([(p.x, p.y) for p in ll.centerline])
+        seg = np.diff(c, axis=0)
+        seg_len2 = np.maximum((seg**2).sum(1), 1e-12)
+        rel = xy[inside, None, :] - c[None, :-1]
+        t = np.clip((rel * seg[None]).sum(-1) / seg_len2, 0.0, 1.0)
+        dist = np.hypot(*(rel - t[..., None] * seg[None]).transpose(2, 0, 1))
+        near = np.argmin(dist, axis=1)
+        seg_dir = np.arctan2(seg[:, 1], seg[:, 0])[near]
+        ok = np.abs(np.angle(np.exp(1j * (psi[inside] - seg_dir)))) < max_heading_diff
+        dmin = dist[np.arange(len(inside)), near]
+        better = ok & (dmin < best_dist[inside])
+        best_dist[inside[better]], best_ll[inside[better]] = dmin[better], k
+    out = {}
+    for k, ll in enumerate(lanelets):
+        tr, n = np.unique(track[best_ll == k], return_counts=True)
+        out[ll.id] = int((n >= min_samples).sum())
+    return out
+
+
+def lanelet_coverage(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: str, min_tracks: int = 1) -> dict[str, object]:
+    """Share of :func:`route_lanelets` with at least ``min_tracks`` tracks on them, and the ids without."""
+    lls = route_lanelets(lmap, scenario)
+    counts = lanelet_track_counts(df, lls)
+    empty = sorted(lid for lid, n in counts.items() if n < min_tracks)
+    return {"share": 1.0 - len(empty) / max(len(lls), 1), "n_lanelets": len(lls), "empty": empty, "counts": counts}

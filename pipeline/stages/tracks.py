@@ -1,0 +1,55 @@
+"""Stage ``tracks``: one figure per scenario of the default data's training tracks over the map.
+
+Reads params ``data.raw_root``, ``data.maps_dir`` and ``scenarios``; writes
+``reports/tracks/<SCENARIO>.png`` (:func:`pipeline.report.tracks.tracks_figure`) and prints each
+scenario's overlap share, yaw-rate-change p99 and lanelet coverage.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from pipeline.data.interaction import read_tracks
+from pipeline.data.maps import load_scenario_map
+from pipeline.errors import clean_errors
+from pipeline.params import check_data_section, get, load_params
+from pipeline.progress import progress_bar
+from pipeline.report.tracks import tracks_figure
+from pipeline.tasks import task_by_scenario
+
+OUT_DIR = Path("reports/tracks")
+
+
+@clean_errors
+def main(
+    params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
+    scenario: Optional[str] = typer.Option(None, "--scenario", help="Full scenario name (default: all)."),
+    out_dir: Path = typer.Option(OUT_DIR, "--out-dir", help="Folder of the PNGs."),
+) -> None:
+    """Draw the training tracks of ``scenario`` (or of every scenario in params) over its map."""
+    p = load_params(params)
+    source = str(params)
+    check_data_section(p, source)
+    raw_root, maps_dir = Path(get(p, "data.raw_root", source)), Path(get(p, "data.maps_dir", source))
+    scenarios = [scenario] if scenario else list(get(p, "scenarios", source))
+    for sc in scenarios:
+        task_by_scenario(sc)
+    console = Console()
+    with progress_bar(console=console, transient=True) as progress:
+        bar = progress.add_task("track figures", total=len(scenarios))
+        for sc in scenarios:
+            df = read_tracks(raw_root / "train" / f"{sc}_train.csv")
+            stats = tracks_figure(df, load_scenario_map(maps_dir, sc), sc, out_dir / f"{sc}.png")
+            console.print(
+                f"{sc}: overlap {100 * stats['overlap_share']:.2f} %, yaw-change p99 {stats['yaw_change_p99']:.1f} "
+                f"deg/s/frame, lanelets used {100 * stats['lanelet_coverage']:.0f} %",
+                highlight=False,
+            )
+            progress.advance(bar)
+
+
+if __name__ == "__main__":
+    typer.run(main)
