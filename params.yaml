@@ -96,3 +96,9 @@ report:
     task: MA
     min_travel: 15.0        # the first test case (val file order) whose target travels at least this far (m) in 3 s
     methods: [vanilla, h2c] # at sweep.main_buffer (vanilla: no memory), seed sweep.seeds[0]
+
+dask:
+  # `h2c-stage sweep` only (no stage reads this section; changing it reruns nothing). On a Dask worker started
+  # with `--resources GPU=<n>`, up to n x runs_per_gpu runs at a time each take a share of a GPU (the small default
+  # model leaves most of a GPU idle); the worker's other runs, and every run on a CPU-only worker, use the CPU.
+  runs_per_gpu: 4
