@@ -20,6 +20,25 @@ stages:
         - ${simulate.out_dir}/train/${item}_train.csv
         - ${simulate.out_dir}/val/${item}_val.csv
 
+  tracks:
+    # One figure per scenario: the training tracks over the map, coloured by speed (reports/tracks/).
+    foreach: ${scenarios}
+    do:
+      cmd: python -m pipeline.stages.tracks --scenario ${item}
+      deps:
+        - pipeline/report/tracks.py
+        - pipeline/sim/quality.py
+        - pipeline/sim/routes.py
+        - pipeline/stages/tracks.py
+        - ${data.maps_dir}/${item}.osm
+        - ${data.raw_root}/train/${item}_train.csv
+      params:
+        - data.raw_root
+        - data.maps_dir
+      outs:
+        - reports/tracks/${item}.png:
+            cache: false
+
   preprocess:
     foreach: ${scenarios}
     do:

@@ -1,8 +1,6 @@
-"""Quality measures (pipeline.sim.quality) on hand-made tracks, and the conflict negotiation of the
-simulator: tie-break, stopping before the zone, traffic keeps flowing."""
+"""Quality measures (pipeline.sim.quality) on hand-made tracks: footprint overlap, yaw-rate spikes,
+lanelet coverage."""
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 import polars as pl
@@ -11,7 +9,6 @@ import pytest
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.quality import boxes_overlap, lanelet_coverage, overlap_share, route_lanelets, yaw_rate_stats
 from pipeline.sim.routes import build_network
-from pipeline.sim.simulate import CONFLICT_MARGIN, DT, SimConfig, TrafficSim, _Group, split_rng
 
 MAPS = "data/maps"
 
@@ -65,76 +62,3 @@ def test_lanelet_coverage_of_one_route() -> None:
     assert len(used - set(r.lanelets)) <= 1 and len(used & set(r.lanelets)) >= len(r.lanelets) - 2
     assert cov["n_lanelets"] == len(route_lanelets(lmap, sc)) and 0 < cov["share"] < 1
 
-
-def _zone_pair(sim: TrafficSim) -> tuple[int, int, dict]:
-    """A route pair with a first-to-arrive conflict zone (no map priority)."""
-    t = sim.tab
-    for z in t.zone:
-        ok = np.isfinite(z["a0"]) & (z["prio"] == 0) & (z["ea"] == z["a0"]) & (z["eb"] == z["b0"]) & (z["a0"] > 30) & (z["b0"] > 30)
-        if ok.any():
-            ra, rb = np.argwhere(ok)[0]
-            return int(ra), int(rb), {k: float(v[ra, rb]) for k, v in z.items()}
-    raise AssertionError("no conflict zone found")
-
-
-def _two_vehicles(sim: TrafficSim, routes: tuple[int, int], s: tuple[float, float], v: float, vids: tuple[int, int]) -> tuple[np.ndarray, _Group]:
-    slots = np.array([0, 1])
-    sim.active[slots] = True
-    sim.route[slots], sim.s[slots], sim.v[slots] = routes, s, v
-    sim.vid[slots], sim.length[slots] = vids, 4.5
-    sim.arrive_c[slots] = -1  # a fresh approach: arrival times are latched anew
-    sim._latch_arrivals(slots)
-    return slots, _Group(np.zeros(2, dtype=np.int64), sim.s[slots], sim.route[slots], sim.length[slots], sim.v[slots])
-
-
-def test_conflict_tie_break_and_stop_before_zone() -> None:
-    """Two vehicles arriving at a zone at once: exactly one yields (the larger vehicle id), and it
-    is told to stop before the zone; the earlier arrival has precedence regardless of id."""
-    sc = "DR_USA_Intersection_GL"
-    net = build_network(load_scenario_map(MAPS, sc), sc)
-    sim = TrafficSim(net, SimConfig(), split_rng(0, sc, "test"), 1)
-    ra, rb, z = _zone_pair(sim)
-    d = 20.0  # front bumpers 20 m before their zones, both at 8 m/s
-    s = (z["a0"] - d - 2.25, z["b0"] - d - 2.25)
-    for vids in ((1, 2), (2, 1)):
-        slots, g = _two_vehicles(sim, (ra, rb), s, 8.0, vids)
-        wait = sim._conflict_wait(slots, g)
-        yielding = np.isfinite(wait)
-        assert yielding.sum() == 1 and yielding[int(np.argmax(vids))]
-        assert wait[yielding][0] == pytest.approx(d - CONFLICT_MARGIN)  # stop point before the zone
-    slots, g = _two_vehicles(sim, (ra, rb), (s[0] + 5.0, s[1]), 8.0, (2, 1))
-    wait = sim._conflict_wait(slots, g)
-    assert np.isfinite(wait[1]) and not np.isfinite(wait[0])
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limit: with the conservative conflict rules GL can gridlock after a few simulated minutes",
-)
-def test_intersection_traffic_keeps_flowing() -> None:
-    """No gridlock at the busiest intersection: vehicles keep leaving in every one of 5 simulated
-    minutes, and at most 5 % of the cars stand inside a conflict zone for more than 10 s without
-    being queued behind another (the issue's target is none; see the simulator's limits)."""
-    sc = "DR_USA_Intersection_GL"
-    net = build_network(load_scenario_map(MAPS, sc), sc)
-    sim = TrafficSim(net, replace(SimConfig()), split_rng(0, sc, "test"), 2)
-    t = sim.tab
-    # Every zone of each route (against any other route): [R, R * Z] extents (m), +inf padded.
-    zone_a0 = np.concatenate([z["a0"] for z in t.zone], axis=1)
-    zone_a1 = np.where(np.isfinite(zone_a0), np.concatenate([z["a1"] for z in t.zone], axis=1), -np.inf)
-    standing = np.zeros(len(sim.s))
-    long_stand = np.zeros(100_000, dtype=bool)  # by vehicle id
-    finished = []
-    for k in range(int(300 / DT)):
-        was = sim.active.copy()
-        sim.step()
-        finished.append(int((was & ~sim.active).sum()))
-        idx = np.flatnonzero(sim.active)
-        r, s, half = sim.route[idx], sim.s[idx], 0.5 * sim.length[idx]
-        inside = ((zone_a0[r] < (s + half)[:, None]) & (zone_a1[r] > (s - half)[:, None])).any(axis=1)
-        stuck = inside & (sim.v[idx] < 0.1) & ~sim.queued[idx]
-        standing[idx] = np.where(stuck, standing[idx] + DT, 0.0)
-        long_stand[sim.vid[idx[standing[idx] > 10.0]]] = True
-    per_minute = np.add.reduceat(np.array(finished), np.arange(0, len(finished), int(60 / DT)))
-    assert (per_minute > 0).all(), per_minute
-    assert long_stand.sum() <= 0.05 * sim.n_spawned, (int(long_stand.sum()), sim.n_spawned)

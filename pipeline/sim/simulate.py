@@ -8,9 +8,8 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 
 * **Routes** (:mod:`pipeline.sim.routes`): lanelet2 ``RoutingGraph`` (German vehicle rules); entries
   are lanelets without predecessor, exits without successor, one shortest path per connected
-  pair; lane changes are smooth blends between centrelines; every driving line is a cubic
-  smoothing spline (curvature-continuous, no heading kinks at centreline vertices). On the shared
-  ZS map, ZS0 keeps the westbound routes (northern carriageway) and ZS2 the eastbound ones.
+  pair; lane changes are smooth blends between centrelines. On the shared ZS map, ZS0 keeps the
+  westbound routes (northern carriageway) and ZS2 the eastbound ones (southern carriageway).
 * **Arrivals**: a Poisson process per entry lanelet (``arrival_rate`` vehicles/s); an arrival
   picks a route from that entry uniformly and waits until the entry is clear: gap to the
   nearest vehicle ahead on the route at least ``s0 + v T``, and the newcomer must not appear
@@ -19,7 +18,7 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 * **Vehicles**: length ~ U(``length``), width ~ U(``width``), desired speed = speed limit x a
   normal factor (clipped to at most 1), IDM parameters per vehicle.
 * **Longitudinal motion**: Intelligent Driver Model, braking bounded by ``max_decel``
-  (6 m/s^2). The leader is the nearest vehicle ahead whose route shares lanelets with the
+  (8 m/s^2). The leader is the nearest vehicle ahead whose route shares lanelets with the
   follower's route within ``lookahead`` m, the distance measured along the follower's route.
   Routes that share no lanelet but whose driving lines converge to within 2 m at under 45
   degrees (overlapping intersection lanelets), and the first metres after a diverge while the
@@ -38,29 +37,10 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   slow down before curves; speeds never exceed the limit. Finite differences of ``vx, vy``
   stay below 9 m/s^2 (checked by the tests for >= 99.9 % of steps).
 * **All-way stops** (MA, EP0): every vehicle stops with its front at the stop line, waits
-  ``stop_dwell`` s, then proceeds; the order through the intersection is then that of the
-  conflict zones below (first to arrive).
-* **Conflict zones**: where two routes' driving lines come within ``CONFLICT_DIST`` (plus their
-  curve-cutting offsets) on lanelets that the routing graph reports as conflicting
-  (``RoutingGraph.conflicting``), outside their shared lanelets (and outside the approach to a
-  roundabout ring, which the merge logic above handles), the routes have a conflict zone; a
-  route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. A vehicle yields before the
-  cluster (or, once past its entry, before the zone) while another vehicle holds the zone (is in
-  it, or can no longer stop before it) or has precedence and is ready to go (not queued):
-  precedence from the map's ``right_of_way`` elements (a yielding vehicle waits while the other
-  would arrive within ``accept_gap`` s), else for the roundabout ring over entering or crossing
-  traffic, else first to arrive (arrival times latched ``APPROACH_DIST`` m before the cluster,
-  ties to the smaller vehicle id). A vehicle does not enter a cluster whose exit is blocked
-  (its leader slower than ``BOX_LEADER_SPEED`` with no room beyond), so queues do not close
-  cycles through an intersection; newcomers spawn slow enough to stop before their first
-  cluster and never next to a car of another route passing their entry. IDM braking is capped at ``max_decel``
-  (6 m/s^2); a vehicle commits to a zone when stopping would need more than ``COMMIT_DECEL``.
-* **Lateral motion**: a per-vehicle share (uniform 0..1) of the route's curve-cutting offset
-  (:func:`pipeline.sim.routes.cut_offset`: a long-wavelength smoothing spline, clipped to the room
-  the lanelets' width leaves, up to ``CUT_MAX`` m on wide lanelets such as roundabout rings), plus
-  a small smooth offset (two sinusoids in arc length, amplitude ``lateral_amplitude`` m each);
-  heading ``psi_rad`` is the direction of motion of the offset path, ``vx, vy`` its velocity
-  (consistent with finite differences of x, y).
+  ``stop_dwell`` s, then proceeds. There is no stop-order negotiation.
+* **Lateral motion**: a small smooth offset from the driving line (two sinusoids in arc length,
+  amplitude ``lateral_amplitude`` m each); heading ``psi_rad`` is the direction of motion of the
+  offset path, ``vx, vy`` its velocity (consistent with finite differences of x, y).
 * **Worlds**: a split simulates ``K`` independent replicas of the scenario in one set of arrays
   (:class:`TrafficSim`; vehicles only interact within their world), ``K`` =
   ``ceil(expected cases / windows_per_world)`` clipped to ``[1, max_worlds]``
@@ -75,11 +55,9 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   number of cases, each with at least one complete car. Windows without a complete car are
   skipped. Train and val are independent runs.
 
-Limits: routes are the shortest path of each entry-exit pair only (no alternative lane-level
-routes, no discretionary or MOBIL lane changes), so turn pockets that no shortest path uses stay
-empty; at high demand intersections congest (the conflict rules are conservative), and over
-long runs GL can gridlock (queues through the intersection close a cycle). No
-pedestrians or cyclists, constant demand, equal demand on every
+Limits: vehicles on crossing paths (routes that neither share a lanelet nor converge) ignore
+each other and may pass through one another inside intersections; no overtaking or
+discretionary lane changes, no pedestrians or cyclists, constant demand, equal demand on every
 entry lanelet, no traffic lights. On ZS0 the whole westbound carriageway (which bows south to
 y ~ 951 m mid-map) carries traffic, so only ~45 % of ZS0's targets fall in the y ~ 958-966 m
 band of the real data (median ~958 m); ZS2's match their band (y ~ 938-951 m). Randomness: one
@@ -101,23 +79,13 @@ from scipy.spatial import cKDTree
 from pipeline.data.interaction import N_FRAMES
 from pipeline.errors import clip
 from pipeline.params import ParamsError, number
-from pipeline.sim.routes import CUT_MAX, DS, RoadNetwork, Route, build_network, speed_cap
+from pipeline.sim.routes import DS, RoadNetwork, Route, build_network, speed_cap
 
 DT = 0.1  #: simulation step (s), the INTERACTION frame interval
 MAX_TARGETS_PER_CASE = 8  #: training samples counted per case at most
 SPAWN_RETRY_S = 0.5  #: a blocked arrival tries again after this long (s)
 CONVERGE_DIST = 2.0  #: driving lines closer than this (m), at under 45 degrees, have converged
 STOP_LINE_GAP = 0.5  #: distance of the stopped front bumper before an all-way-stop line (m)
-CONFLICT_DIST = 3.2  #: driving lines closer than this (m), sharing no lanelet, form a conflict zone
-CONFLICT_CLUSTER_GAP = 6.0  #: conflict zones of a route closer than this (m) are entered as one
-CONFLICT_MARGIN = 1.0  #: a yielding vehicle stops this far (m) before the conflict zone
-CONFLICT_MIN_SPEED = 2.0  #: speed floor (m/s) of the arrival-time estimate at a conflict zone
-APPROACH_DIST = 40.0  #: a vehicle's arrival time at its next conflict cluster is fixed this far before it (m)
-QUEUE_GAP = 2.0  #: a vehicle this close (m, bumper gap beyond s0) behind a slow leader is queued
-BOX_LEADER_SPEED = 5.0  #: a leader slower than this (m/s) beyond a conflict cluster blocks its entry
-SPAWN_REACH = 6.5  #: a newcomer waits while a car of another route is this close (m) to its start point
-IN_CLUSTER_SPEED = 1.0  #: inside a conflict cluster only vehicles slower than this (m/s) yield
-COMMIT_DECEL = 5.0  #: a vehicle that would need more than this to stop before a zone goes on (m/s^2)
 
 
 @dataclass(frozen=True)
@@ -131,7 +99,7 @@ class SimConfig:
     accept_gap: float = 3.0  #: a yielding vehicle waits while a priority vehicle is this close in time (s)
     max_lateral_accel: float = 2.5  #: curvature speed cap (m/s^2)
     comfortable_decel: float = 2.0  #: IDM b and the braking envelope before curves (m/s^2)
-    max_decel: float = 6.0  #: physical braking limit (m/s^2)
+    max_decel: float = 8.0  #: physical braking limit (m/s^2)
     max_accel: tuple[float, float] = (1.0, 2.0)  #: IDM a, uniform range (m/s^2)
     time_headway: tuple[float, float] = (1.0, 1.8)  #: IDM T, uniform range (s)
     min_gap: tuple[float, float] = (1.5, 3.0)  #: IDM s0, uniform range (m)
@@ -198,23 +166,10 @@ def split_rng(seed: int, scenario: str, split: str) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(scenario.encode()), zlib.crc32(split.encode())])
 
 
-def route_tables(network: RoadNetwork, cfg: SimConfig) -> _Tables:
-    """The flat route, shared-run and conflict-zone tables of ``network`` (built once per network
-    and config; :class:`TrafficSim` takes them ready-made so train and val share them)."""
-    return _Tables(network.routes, network.yields, network.conflicts, network.ring, cfg)
-
-
 class _Tables:
     """Routes as flat arrays for vectorised lookups."""
 
-    def __init__(
-        self,
-        routes: list[Route],
-        yields: frozenset[tuple[int, int]],
-        conflicts: frozenset[tuple[int, int]],
-        ring: frozenset[int],
-        cfg: SimConfig,
-    ) -> None:
+    def __init__(self, routes: list[Route], yields: frozenset[tuple[int, int]], cfg: SimConfig) -> None:
         n = [len(r.xy) for r in routes]
         self.offset = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
         self.npts = np.array(n, dtype=np.int64)
@@ -223,10 +178,6 @@ class _Tables:
         self.y = np.concatenate([r.xy[:, 1] for r in routes])
         self.heading = np.concatenate([r.heading for r in routes])
         self.curv = np.concatenate([r.curvature for r in routes])
-        #: curvature of the driving line as sampled (1/m, unsmoothed): the offset path's velocity
-        self.line_curv = np.concatenate([np.gradient(r.heading) / DS if len(r.heading) > 1 else np.zeros(len(r.heading)) for r in routes])
-        self.cut = np.concatenate([r.cut for r in routes])
-        self.cut_slope = np.concatenate([np.gradient(r.cut) / DS if len(r.cut) > 1 else np.zeros(len(r.cut)) for r in routes])
         self.env = np.concatenate([speed_cap(r, cfg.max_lateral_accel, cfg.comfortable_decel) for r in routes])
         self.limit = np.concatenate([r.speed_limit for r in routes])
         nstop = max([len(r.stop_s) for r in routes] + [1])
@@ -234,11 +185,6 @@ class _Tables:
         for i, r in enumerate(routes):
             self.stops[i, : len(r.stop_s)] = r.stop_s
         pair = _pair_tables(routes, yields)
-        self.spawn_lo, self.spawn_hi = _spawn_tables(routes)
-        zone, self.cluster_start, self.cluster_end = _conflict_tables(routes, pair, yields, conflicts, ring, cfg.merge_zone)
-        # Per zone z: [R, R] arrays (see _conflict_tables), and the route pairs with any zone.
-        self.zone = [{name: np.ascontiguousarray(arr[:, :, z]) for name, arr in zone.items()} for z in range(zone["a0"].shape[2])]
-        self.has_zone = np.isfinite(zone["a0"]).any(axis=2)
         # Per run k: [K] lists of [R, R] arrays (contiguous, for cheap gathers).
         self.off, self.b0, self.b1, self.prio = (
             [np.ascontiguousarray(pair[name][:, :, k]) for k in range(pair["b0"].shape[2])]
@@ -340,141 +286,6 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
     return tab
 
 
-def _spawn_tables(routes: list[Route]) -> tuple[np.ndarray, np.ndarray]:
-    """[R, R] arc-length ranges (m) on route b (column) whose driving line passes within
-    :data:`SPAWN_REACH` of route a's (row) start point (+inf, -inf where none; none for a = b,
-    whose vehicles the arrival's gap check handles)."""
-    nr = len(routes)
-    lo, hi = np.full((nr, nr), np.inf), np.full((nr, nr), -np.inf)
-    starts = np.array([r.xy[0] for r in routes])
-    for ib, rb in enumerate(routes):
-        for ia, near in enumerate(cKDTree(rb.xy).query_ball_point(starts, SPAWN_REACH)):
-            if near and ia != ib:
-                lo[ia, ib], hi[ia, ib] = min(near) * DS, max(near) * DS
-    return lo, hi
-
-
-def _intervals(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Maximal runs ``[i0, i1)`` of True in a 1-D bool array."""
-    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
-
-
-def _lanelet_per_sample(route: Route) -> np.ndarray:
-    """Lanelet id of every driving-line sample of ``route`` (the first range holding its arc length)."""
-    s = np.arange(len(route.xy)) * DS
-    out = np.full(len(s), route.lanelets[-1], dtype=np.int64)
-    for lid, a, b in reversed(route.lanelet_ranges):
-        out[(s >= a - 1e-6) & (s <= b + 1e-6)] = lid
-    return out
-
-
-def _conflict_tables(
-    routes: list[Route],
-    pair: dict[str, np.ndarray],
-    yields: frozenset[tuple[int, int]],
-    conflicts: frozenset[tuple[int, int]],
-    ring: frozenset[int],
-    merge_zone: float,
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """Conflict zones of every route pair, as [R, R, Z] arrays (padded with a0 = +inf).
-
-    A zone of follower route a and other route b is a stretch where the two driving lines come
-    within :data:`CONFLICT_DIST` (plus both lines' curve-cutting offsets there) of each other on lanelets that the routing graph reports as
-    conflicting (``conflicts``: crossing or merging inside an intersection or roundabout), where both are
-    not inside the same shared run, nor ``merge_zone`` m before one that begins on a roundabout ring
-    (entries into the circulating stream are followed, not negotiated; other merges are negotiated). ``a0 .. a1`` and ``b0 .. b1`` are the zone on a and on b (m); ``ea`` / ``eb``
-    the entry of the zone's cluster on a / b (zones closer than :data:`CONFLICT_CLUSTER_GAP` are
-    entered as one, so a vehicle never stops between them); ``prio`` is -1 where the map makes a
-    yield to b (``right_of_way``: a route through a yield lanelet of a right-of-way lanelet of b),
-    +1 in the opposite case; without such elements, a route on a roundabout ring (``ring``) at the
-    zone has priority over one that is not; 0 otherwise (first to arrive).
-    """
-    nr = len(routes)
-    trees = [cKDTree(r.xy) for r in routes]
-    lanelets = [set(r.lanelets) for r in routes]
-    sample_ll = [_lanelet_per_sample(r) for r in routes]
-    conflict_arr = np.array(sorted(conflicts), dtype=np.int64).reshape(-1, 2)
-    conflict_keys = np.unique(conflict_arr[:, 0] * (1 << 32) + conflict_arr[:, 1])
-
-    def conflicting(la: np.ndarray, lb: np.ndarray) -> np.ndarray:
-        """Element-wise: lanelets ``la[k]`` and ``lb[k]`` conflict in the routing graph."""
-        return np.isin(la * (1 << 32) + lb, conflict_keys)
-
-    def excluded(ia: int, ib: int, jb: np.ndarray) -> np.ndarray:
-        """Samples of route ia on a lanelet that route ib also drives, or (with their nearest sample
-        ``jb`` on route ib) both within ``merge_zone`` m before a shared run that begins on a
-        roundabout ring (an entry into the circulating stream: followed, not negotiated)."""
-        out = np.isin(sample_ll[ia], list(lanelets[ib])) | np.isin(sample_ll[ib][jb], list(lanelets[ia]))
-        sa = np.arange(len(routes[ia].xy)) * DS
-        sb = jb * DS
-        for k in range(pair["b0"].shape[2]):
-            b0 = pair["b0"][ia, ib, k]
-            if np.isfinite(b0):
-                a0 = b0 + pair["off"][ia, ib, k]
-                first = int(sample_ll[ib][min(int(round(b0 / DS)), len(sample_ll[ib]) - 1)])
-                if first in ring:
-                    out |= (sa >= a0 - merge_zone) & (sa <= a0) & (sb >= b0 - merge_zone) & (sb <= b0)
-        return out
-
-    zones: dict[tuple[int, int], list[list[float]]] = {}
-    for ia in range(nr):
-        for ib in range(ia + 1, nr):
-            reach = CONFLICT_DIST + 2.0 * CUT_MAX
-            d, jb = trees[ib].query(routes[ia].xy, distance_upper_bound=reach)
-            jb = np.minimum(jb, len(routes[ib].xy) - 1)
-            close_a = d < CONFLICT_DIST + np.abs(routes[ia].cut) + np.abs(routes[ib].cut[jb])
-            close_a &= ~excluded(ia, ib, jb) & conflicting(sample_ll[ia], sample_ll[ib][jb])
-            if not close_a.any():
-                continue
-            d2, ja = trees[ia].query(routes[ib].xy, distance_upper_bound=reach)
-            ja = np.minimum(ja, len(routes[ia].xy) - 1)
-            close_b = d2 < CONFLICT_DIST + np.abs(routes[ib].cut) + np.abs(routes[ia].cut[ja])
-            close_b &= ~excluded(ib, ia, ja) & conflicting(sample_ll[ib], sample_ll[ia][ja])
-            iv_b = _intervals(close_b)
-            a_yields = any((x, y) in yields for x in lanelets[ia] for y in lanelets[ib])
-            b_yields = any((y, x) in yields for x in lanelets[ia] for y in lanelets[ib])
-            map_prio = float(b_yields and not a_yields) - float(a_yields and not b_yields)
-            for i0, i1 in _intervals(close_a):
-                i = i0 + int(np.argmin(d[i0:i1]))
-                j = int(jb[i])
-                prio = map_prio
-                if prio == 0:
-                    prio = float(int(sample_ll[ia][i]) in ring) - float(int(sample_ll[ib][j]) in ring)
-                match = [(j0, j1) for j0, j1 in iv_b if j0 <= j < j1]
-                if not match:
-                    continue
-                j0, j1 = match[0]
-                a0, a1, b0, b1 = i0 * DS, (i1 - 1) * DS, j0 * DS, (j1 - 1) * DS
-                zones.setdefault((ia, ib), []).append([a0, a1, b0, b1, prio])
-                zones.setdefault((ib, ia), []).append([b0, b1, a0, a1, -prio])
-    # Clusters per route over all its zones: [start, end] (m), and each zone's cluster entry.
-    entry: dict[tuple[int, float], float] = {}
-    clusters: list[list[list[float]]] = []
-    for ia in range(nr):
-        iv = sorted({(z[0], z[1]) for (x, _), lst in zones.items() if x == ia for z in lst})
-        mine: list[list[float]] = []
-        for a0, a1 in iv:
-            if not mine or a0 > mine[-1][1] + CONFLICT_CLUSTER_GAP:
-                mine.append([a0, a1])
-            mine[-1][1] = max(mine[-1][1], a1)
-            entry[ia, a0] = mine[-1][0]
-        clusters.append(mine)
-    nc = max([len(c) for c in clusters] + [1])
-    cluster_start, cluster_end = np.full((nr, nc), np.inf), np.full((nr, nc), np.inf)
-    for ia, mine in enumerate(clusters):
-        for c, (a0, a1) in enumerate(mine):
-            cluster_start[ia, c], cluster_end[ia, c] = a0, a1
-    k = max([len(v) for v in zones.values()] + [1])
-    tab = {name: np.full((nr, nr, k), np.inf) for name in ("a0", "a1", "b0", "b1", "ea", "eb")}
-    tab["prio"] = np.zeros((nr, nr, k))
-    for (ia, ib), lst in zones.items():
-        for z, (a0, a1, b0, b1, prio) in enumerate(lst):
-            tab["a0"][ia, ib, z], tab["a1"][ia, ib, z], tab["b0"][ia, ib, z], tab["b1"][ia, ib, z] = a0, a1, b0, b1
-            tab["ea"][ia, ib, z], tab["eb"][ia, ib, z], tab["prio"][ia, ib, z] = entry[ia, a0], entry[ib, b0], prio
-    return tab, cluster_start, cluster_end
-
-
 class _Group:
     """A set of vehicles (or would-be vehicles) for the pairwise interaction: world index (sorted
     ascending for candidate sets), position s (m), route, length (m), speed (m/s), yielding-wait flag."""
@@ -507,21 +318,14 @@ class TrafficSim:
     vehicles or worlds.
     """
 
-    def __init__(
-        self,
-        network: RoadNetwork,
-        cfg: SimConfig,
-        rng: np.random.Generator,
-        n_worlds: int = 1,
-        tables: _Tables | None = None,
-    ) -> None:
+    def __init__(self, network: RoadNetwork, cfg: SimConfig, rng: np.random.Generator, n_worlds: int = 1) -> None:
         if not network.routes:
             raise ValueError("road network has no routes")
         if n_worlds < 1:
             raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
         self.cfg, self.rng = cfg, rng
         self.routes = network.routes
-        self.tab = tables if tables is not None else route_tables(network, cfg)
+        self.tab = _Tables(network.routes, network.yields, cfg)
         entries = sorted({r.entry for r in network.routes})
         per_entry = [[i for i, r in enumerate(network.routes) if r.entry == e] for e in entries]
         self.entry_nroutes = np.array([len(p) for p in per_entry], dtype=np.int64)
@@ -541,16 +345,10 @@ class TrafficSim:
         self.v = np.zeros(c)
         self.next_stop = np.zeros(c, dtype=np.int64)
         self.stop_timer = np.zeros(c)
-        # Conflict negotiation: next cluster (index on the route, -1 none), latched arrival time
-        # there (s, +inf until latched), queued behind a slow leader in the last step.
-        self.arrive_c = np.full(c, -1, dtype=np.int64)
-        self.arrive_t = np.full(c, np.inf)
-        self.queued = np.zeros(c, dtype=bool)
         # Per-vehicle constants: desired speed factor, IDM a, T, s0, size, lateral sinusoids.
         self.v0f, self.a, self.T, self.s0 = (np.ones(c) for _ in range(4))
         self.length, self.width = np.ones(c), np.ones(c)
         self.lat_amp = np.zeros((c, 2))
-        self.cut_share = np.zeros(c)  # share (0..1) of the route's curve-cutting offset the driver takes
         self.lat_k = np.ones((c, 2))
         self.lat_ph = np.zeros((c, 2))
         self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
@@ -619,112 +417,6 @@ class TrafficSim:
         use_wait = wait < gap
         return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
 
-    def _latch_arrivals(self, idx: np.ndarray) -> None:
-        """Update each active vehicle's next conflict cluster and its latched arrival time there.
-
-        The next cluster is the first one on the route that the vehicle's rear has not cleared.
-        Once the front is within :data:`APPROACH_DIST` of the cluster's stop point, the vehicle's
-        arrival time is fixed at ``now + distance / max(v, CONFLICT_MIN_SPEED)`` (s) and kept until
-        it clears the cluster: the first-to-arrive order at a cluster never changes afterwards.
-        """
-        t = self.tab
-        r, s, v, L = self.route[idx], self.s[idx], self.v[idx], self.length[idx]
-        start, end = t.cluster_start[r], t.cluster_end[r]
-        pending = np.isfinite(start) & (end + CONFLICT_MARGIN > (s - 0.5 * L)[:, None])
-        c = np.where(pending.any(axis=1), np.argmax(pending, axis=1), -1)
-        changed = c != self.arrive_c[idx]
-        self.arrive_c[idx] = c
-        self.arrive_t[idx] = np.where(changed, np.inf, self.arrive_t[idx])
-        dist = np.where(c >= 0, start[np.arange(len(c)), np.maximum(c, 0)], np.inf) - CONFLICT_MARGIN - (s + 0.5 * L)
-        latch = ~np.isfinite(self.arrive_t[idx]) & (dist < APPROACH_DIST)
-        eta = self.time + np.maximum(dist, 0.0) / np.maximum(v, CONFLICT_MIN_SPEED)
-        self.arrive_t[idx] = np.where(latch, eta, self.arrive_t[idx])
-
-    def _conflict_wait(self, idx: np.ndarray, g: _Group) -> np.ndarray:
-        """Distance (m) from each active vehicle's front bumper to where it must stop and yield at a
-        conflict zone (+inf where it may go on).
-
-        Vehicle i (route a) yields before the cluster entry of its zone with j (route b), or before
-        the zone itself once past the cluster's entry if it is already slower than
-        :data:`IN_CLUSTER_SPEED` (held up in a queue there; moving vehicles clear a cluster they
-        entered, so no new stops inside an intersection can close a cycle), while j has not cleared the
-        zone and either holds it (occupies it, or can no longer stop before it braking at
-        :data:`COMMIT_DECEL`) or has precedence and is ready to go (not queued behind a
-        slow leader in the last step). Precedence: by the map where it gives one (right of way,
-        roundabout ring; a yielding i waits while j would arrive within ``accept_gap`` s), otherwise
-        first to arrive (the arrival times latched by :meth:`_latch_arrivals`; ties go to the
-        smaller vehicle id). i yields only while it can still stop before the zone, so it never
-        stops inside a zone it yields at. Precedence is a strict order, so vehicles ready to go
-        never wait for one another in a cycle.
-        """
-        t, cfg = self.tab, self.cfg
-        n = len(g.s)
-        wait = np.full(n, np.inf)
-        if not n or not t.zone:
-            return wait
-        ii, jj = _same_world_pairs(g.w, g.w, self.n_worlds)
-        keep = np.flatnonzero(t.has_zone[g.r[ii], g.r[jj]] & (ii != jj))
-        if not len(keep):
-            return wait
-        ii, jj = ii[keep], jj[keep]
-        ra, rb = g.r[ii], g.r[jj]
-        si, sj, hi, hj, vi, vj = g.s[ii], g.s[jj], 0.5 * g.L[ii], 0.5 * g.L[jj], g.v[ii], g.v[jj]
-        key_i, key_j = self.arrive_t[idx[ii]], self.arrive_t[idx[jj]]
-        first_j = (key_j < key_i) | ((key_j == key_i) & (self.vid[idx[jj]] < self.vid[idx[ii]]))
-        ci, cj = self.arrive_c[idx[ii]], self.arrive_c[idx[jj]]
-        entry_i = t.cluster_start[ra, np.maximum(ci, 0)]
-        entry_j = np.where(cj >= 0, t.cluster_start[rb, np.maximum(cj, 0)], np.inf)
-        ready_j = ~self.queued[idx[jj]]
-        stop_i = vi**2 / (2.0 * COMMIT_DECEL)
-        stop_j = vj**2 / (2.0 * COMMIT_DECEL)
-        d_wait = np.full(len(ii), np.inf)
-        for z in t.zone:
-            a0, b0, b1 = z["a0"][ra, rb], z["b0"][ra, rb], z["b1"][ra, rb]
-            ea, eb, prio = z["ea"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
-            # Stop point: before the cluster while i can still stop there; inside the cluster only a
-            # (queued) vehicle that is already slower than IN_CLUSTER_SPEED stops before the zone.
-            to_cluster = ea - CONFLICT_MARGIN - (si + hi)
-            to_zone = np.where(vi < IN_CLUSTER_SPEED, a0 - CONFLICT_MARGIN - (si + hi), -np.inf)
-            gap_i = np.where(to_cluster >= stop_i, to_cluster, to_zone)
-            free_i = np.isfinite(ea) & (ea == entry_i) & (gap_i >= stop_i)
-            cleared_j = sj - hj > b1 + CONFLICT_MARGIN
-            # j holds the zone when it cannot stop before it, or when it is inside its cluster and
-            # too fast to yield there (it will cross every zone of the cluster).
-            gap_j = eb - CONFLICT_MARGIN - (sj + hj)
-            committed_j = (gap_j < stop_j) & (vj >= IN_CLUSTER_SPEED)
-            holds_j = ~cleared_j & ((b0 - CONFLICT_MARGIN - (sj + hj) < stop_j) | committed_j)
-            approaching_j = ~cleared_j & (eb == entry_j) & ready_j
-            eta_j = np.maximum(b0 - (sj + hj), 0.0) / np.maximum(vj, CONFLICT_MIN_SPEED)
-            precedence = np.where(prio < 0, eta_j < cfg.accept_gap, (prio == 0) & first_j)
-            yield_ = free_i & (holds_j | (approaching_j & precedence))
-            d_wait = np.minimum(d_wait, np.where(yield_, np.maximum(gap_i, 0.0), np.inf))
-        np.minimum.at(wait, ii, d_wait)
-        return wait
-
-    def _box_wait(self, g: _Group, s0: np.ndarray, gap: np.ndarray, v_l: np.ndarray) -> np.ndarray:
-        """Distance (m) from each vehicle's front bumper to the entry of its next conflict cluster
-        where it must wait because the cluster's exit is blocked (+inf where it may go on); ``s0``
-        are the vehicles' IDM minimum gaps (m).
-
-        A vehicle that can still stop before the cluster (braking at :data:`COMMIT_DECEL`) does
-        not enter it while its leader (bumper ``gap`` m ahead, speed ``v_l`` m/s) is slower than
-        :data:`BOX_LEADER_SPEED` and leaves no room for it beyond the cluster (its length plus
-        ``s0``): queues never reach into a conflict zone from behind, so they cannot close a cycle
-        of vehicles waiting for one another.
-        """
-        t = self.tab
-        start = t.cluster_start[g.r]  # [n, C], ascending, +inf padded
-        end = t.cluster_end[g.r]
-        front = g.s + 0.5 * g.L
-        to_entry = start - CONFLICT_MARGIN - front[:, None]
-        ahead = to_entry >= (g.v**2 / (2.0 * COMMIT_DECEL))[:, None]
-        has = ahead.any(axis=1)
-        c = np.argmax(ahead, axis=1)
-        rows = np.arange(len(c))
-        room = end[rows, c] - front + g.L + s0
-        block = has & np.isfinite(start[rows, c]) & (gap < room) & (v_l < BOX_LEADER_SPEED)
-        return np.where(block, np.maximum(to_entry[rows, c], 0.0), np.inf)
-
     # ---------------------------------------------------------------- dynamics
     def step(self) -> None:
         """Advance all vehicles by ``DT``, remove those past their exit, admit arrivals."""
@@ -733,13 +425,6 @@ class TrafficSim:
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
             gap, v_l, hard_gap, waiting = self._interact(grp, grp)
-            self._latch_arrivals(idx)
-            box_wait = self._box_wait(grp, self.s0[idx], gap, v_l)
-            self.queued[idx] = (box_wait < np.inf) | ((gap < self.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED))
-            zone_wait = np.minimum(self._conflict_wait(idx, grp), box_wait)
-            yielding = zone_wait < gap
-            gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
-            hard_gap = np.minimum(hard_gap, zone_wait + 0.3)
             stop_s = t.stops[r, self.next_stop[idx]]
             stop_gap = stop_s - (s + 0.5 * L)
             a, T, s0 = self.a[idx], self.T[idx], self.s0[idx]
@@ -796,9 +481,6 @@ class TrafficSim:
         T, s0 = rng.uniform(*cfg.time_headway, n), rng.uniform(*cfg.min_gap, n)
         first = t.offset[route]
         v = np.minimum(v0f * t.limit[first], t.env[first])
-        # A newcomer can still stop comfortably before its route's first conflict cluster.
-        to_cluster = np.maximum(t.cluster_start[route, 0] - CONFLICT_MARGIN - 0.5 * length, 0.0)
-        v = np.minimum(v, np.sqrt(2.0 * cfg.comfortable_decel * to_cluster))
         idx, act = self._active_group()
         # The newcomer as a follower: room for it at the start of its route (it may enter slower).
         new = _Group(wd, np.full(n, -0.01), route, length, v)
@@ -817,7 +499,6 @@ class TrafficSim:
             )
             bad = g_back < self.s0[fol] + self.v[fol] * self.T[fol]
             ok[np.isin(wd, fol[bad] // self.cap)] = False
-        ok &= ~self._spawn_blocked(wd, route)
         blocks = self.active.reshape(self.n_worlds, self.cap)[wd]
         ok &= ~blocks.all(axis=1)
         slot = wd * self.cap + blocks.argmin(axis=1)
@@ -832,41 +513,25 @@ class TrafficSim:
         self.n_spawned += m
         self.route[slot], self.s[slot], self.v[slot] = route[ok], 0.0, v[ok]
         self.next_stop[slot], self.stop_timer[slot] = 0, 0.0
-        self.arrive_c[slot], self.arrive_t[slot], self.queued[slot] = -1, np.inf, False
         self.v0f[slot], self.a[slot], self.T[slot], self.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
         self.length[slot], self.width[slot] = length[ok], rng.uniform(*cfg.width, m)
         self.lat_amp[slot] = rng.uniform(0.3, 1.0, (m, 2)) * cfg.lateral_amplitude
         self.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
         self.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
-        self.cut_share[slot] = rng.uniform(0.0, 1.0, m)
-
-    def _spawn_blocked(self, wd: np.ndarray, route: np.ndarray) -> np.ndarray:
-        """Per newcomer (world ``wd``, route): whether a vehicle of another route of its world is
-        within :data:`SPAWN_REACH` of the newcomer's start point (it passes the entry)."""
-        t = self.tab
-        idx, act = self._active_group()
-        ii, jj = _same_world_pairs(wd, act.w, self.n_worlds)
-        ra, rb, sj = route[ii], act.r[jj], act.s[jj]
-        near = (sj >= t.spawn_lo[ra, rb]) & (sj <= t.spawn_hi[ra, rb])
-        blocked = np.zeros(len(wd), dtype=bool)
-        np.logical_or.at(blocked, ii, near)
-        return blocked
 
     # ---------------------------------------------------------------- output
-    def snapshot(self, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Active vehicles now (or the slots ``idx``, ascending): world, id, x, y (m), vx, vy (m/s),
-        psi (rad), length, width (m)."""
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Active vehicles now: world, id, x, y (m), vx, vy (m/s), psi (rad), length, width (m)."""
         t = self.tab
-        idx = np.flatnonzero(self.active) if idx is None else idx
+        idx = np.flatnonzero(self.active)
         r, s, v = self.route[idx], self.s[idx], self.v[idx]
         fi, fw = t.index(r, s)
         px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
-        th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.line_curv, fi, fw)
+        th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.curv, fi, fw)
         amp, k, ph = self.lat_amp[idx], self.lat_k[idx], self.lat_ph[idx]
         arg = k * s[:, None] + ph
-        f = self.cut_share[idx]
-        d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw)
-        dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw)
+        d = (amp * np.sin(arg)).sum(axis=1)
+        dd = (amp * k * np.cos(arg)).sum(axis=1)
         c, sn = np.cos(th), np.sin(th)
         # Direction of motion of the offset path p + d n: (1 - kappa d) t + d' n.
         ux = (1.0 - kappa * d) * c - dd * sn
@@ -916,7 +581,6 @@ def simulate_split(
     n_samples: int | None = None,
     n_cases: int | None = None,
     progress: Callable[[int], None] | None = None,
-    tables: _Tables | None = None,
 ) -> pl.DataFrame:
     """Cut cases from ``K`` parallel continuous runs until ``n_samples`` training samples or ``n_cases`` cases.
 
@@ -924,7 +588,6 @@ def simulate_split(
     is given. ``K`` (:func:`n_worlds_for`) depends on the goal and the config only. Windows are
     taken in time order and, within one window, in world order; case ids 1, 2, ... follow that
     order. ``progress`` is called with the increment of the goal (samples or cases) per window.
-    ``tables`` (:func:`route_tables` of ``network`` and ``cfg``) saves building them again.
     Returns the INTERACTION columns (see :func:`to_frame`).
     """
     if (n_samples is None) == (n_cases is None):
@@ -932,7 +595,7 @@ def simulate_split(
     goal = n_samples if n_samples is not None else n_cases
     assert goal is not None
     n_worlds = n_worlds_for(goal, MAX_TARGETS_PER_CASE if n_samples is not None else 1, cfg)
-    sim = TrafficSim(network, cfg, rng, n_worlds, tables)
+    sim = TrafficSim(network, cfg, rng, n_worlds)
     for _ in range(int(round(cfg.warmup_s / DT))):  # once per world, all worlds at once
         sim.step()
     cases: list[dict[str, np.ndarray]] = []
@@ -1006,9 +669,8 @@ def simulate_scenario(
     """
     cfg = cfg or SimConfig()
     network = build_network(lmap, scenario)
-    tables = route_tables(network, cfg)
     out = {}
     for split, kw in (("train", {"n_samples": n_train_samples}), ("val", {"n_cases": n_val_cases})):
         cb = (lambda k, sp=split: progress(sp, k)) if progress is not None else None
-        out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, tables=tables, **kw)
+        out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, **kw)
     return out
