@@ -24,10 +24,6 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-import yaml
-
-SHORTS = ["MA", "FT", "LN", "ZS2", "OF", "EP0", "GL", "ZS0"]
-
 
 def _env() -> dict[str, str]:
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
@@ -45,16 +41,11 @@ def _time(cmd: list[str], cwd: Path) -> float:
 
 
 def _tiny(repo: Path) -> None:
-    """The tests' tiny params (tests/test_sweep.py), committed in the clone."""
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    params["simulate"]["profile"] = "tiny"
-    params["simulate"]["profiles"] = {"tiny": {"train_samples": {s: 24 for s in SHORTS}, "val_cases": {s: 5 for s in SHORTS}}}
-    params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
-    params["train"]["snapshots"] = [1, 8]
-    params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
-                       "extra_methods": ["er"]}
-    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    """The tests' tiny params (tests/tiny_pipeline.py), committed in the clone."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from tiny_pipeline import write_tiny_params
+
+    write_tiny_params(repo)
     subprocess.run(["git", "-c", "user.email=bench@example.com", "-c", "user.name=bench", "commit", "-qam", "tiny"],
                    cwd=repo, check=True)
 

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from tiny_pipeline import make_tiny_repo
 
 pytest.importorskip("distributed")
 
-ROOT = Path(__file__).resolve().parents[1]
-SHORTS = ["MA", "FT", "LN", "ZS2", "OF", "EP0", "GL", "ZS0"]
 RUNS = {"train-nomem@vanilla-0": "vanilla/bs0/seed0", "train-nomem@vanilla-1": "vanilla/bs0/seed1",
         "train-nomem@joint-0": "joint/bs0/seed0", "train-nomem@joint-1": "joint/bs0/seed1",
         "train@der-8-0": "der/bs8/seed0", "train@der-8-1": "der/bs8/seed1",
@@ -57,33 +56,7 @@ def _metrics(repo: Path, run: str) -> dict:
 @pytest.fixture(scope="module")
 def template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A fresh repository on tiny params (as tests/test_experiment_e2e.py), nothing run yet."""
-    repo = tmp_path_factory.mktemp("sweep") / "template"
-    repo.mkdir()
-    for name in ("pipeline", "h2c"):
-        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
-    for name in ("dvc.yaml", ".gitignore", ".dvcignore"):
-        shutil.copy(ROOT / name, repo / name)
-    (repo / "data" / "maps").mkdir(parents=True)
-    shutil.copy(ROOT / "data" / "paper_results.json", repo / "data")
-    params = yaml.safe_load((ROOT / "params.yaml").read_text())
-    for scenario in params["scenarios"]:
-        shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
-    params["simulate"]["profile"] = "tiny"
-    params["simulate"]["profiles"] = {"tiny": {"train_samples": {s: 24 for s in SHORTS}, "val_cases": {s: 5 for s in SHORTS}}}
-    params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
-    params["train"]["snapshots"] = [1, 8]
-    params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
-                       "extra_methods": ["er"]}
-    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    for split in ("train", "val"):
-        for d in (repo / "data" / "raw" / "simulated" / split, repo / "data" / "samples" / split):
-            d.mkdir(parents=True, exist_ok=True)
-    _run(["git", "init", "-q"], repo)
-    _run(["git", "config", "user.email", "test@example.com"], repo)
-    _run(["git", "config", "user.name", "test"], repo)
-    _run(["dvc", "init", "-q"], repo)
-    _run(["dvc", "config", "core.analytics", "false"], repo)
+    repo = make_tiny_repo(tmp_path_factory.mktemp("sweep") / "template")
     _run(["git", "add", "-A"], repo)
     _run(["git", "commit", "-qm", "template"], repo)
     return repo

@@ -1,0 +1,58 @@
+"""The pipeline on tiny params in a temporary git + DVC repository: shared by the end-to-end tests
+(tests/test_experiment_e2e.py, tests/test_sweep.py) and benchmarks/bench_sweep.py --tiny."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pipeline.tasks import TASKS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny_params(params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` scaled down in place (24 training samples and 5 val cases per task, a 4-channel
+    model, two seeds of DER at buffers 8 and 16 plus ER) and returned."""
+    shorts = [t.short for t in TASKS]
+    params["simulate"]["profile"] = "tiny"
+    params["simulate"]["profiles"] = {"tiny": {"train_samples": dict.fromkeys(shorts, 24),
+                                               "val_cases": dict.fromkeys(shorts, 5)}}
+    params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
+    params["train"]["snapshots"] = [1, 8]
+    params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
+                       "extra_methods": ["er"]}
+    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
+    return params
+
+
+def write_tiny_params(repo: Path) -> None:
+    """Rewrite ``repo/params.yaml`` with :func:`tiny_params`."""
+    params = tiny_params(yaml.safe_load((repo / "params.yaml").read_text()))
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def make_tiny_repo(repo: Path) -> Path:
+    """A git + DVC repository at ``repo`` with this checkout's code, dvc.yaml, maps and tiny params;
+    nothing run or committed yet."""
+    repo.mkdir(parents=True, exist_ok=True)
+    for name in ("pipeline", "h2c"):
+        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", "params.yaml", ".gitignore", ".dvcignore"):
+        shutil.copy(ROOT / name, repo / name)
+    (repo / "data" / "maps").mkdir(parents=True)
+    shutil.copy(ROOT / "data" / "paper_results.json", repo / "data")
+    for scenario in yaml.safe_load((ROOT / "params.yaml").read_text())["scenarios"]:
+        shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
+    write_tiny_params(repo)
+    for split in ("train", "val"):
+        for d in (repo / "data" / "raw" / "simulated" / split, repo / "data" / "samples" / split):
+            d.mkdir(parents=True, exist_ok=True)
+    for cmd in (["git", "init", "-q"], ["git", "config", "user.email", "test@example.com"],
+                ["git", "config", "user.name", "test"], ["dvc", "init", "-q"],
+                ["dvc", "config", "core.analytics", "false"]):
+        subprocess.run(cmd, cwd=repo, check=True, capture_output=True)
+    return repo
