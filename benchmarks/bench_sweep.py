@@ -2,6 +2,7 @@
 
     python benchmarks/bench_sweep.py                      # every run of the default profile, 2 workers (about 1 h)
     python benchmarks/bench_sweep.py --seeds 0            # only the runs of seed 0 (a third of the stages)
+    python benchmarks/bench_sweep.py --stages 'train*-200-0' --stages 'train-*-0'   # the main-buffer runs of seed 0
     python benchmarks/bench_sweep.py --tiny               # tiny params (as the tests): checks the benchmark itself
     python benchmarks/bench_sweep.py --fresh-clone        # also: `make repro` in a fresh clone (set-up included)
 
@@ -52,11 +53,12 @@ def _tiny(repo: Path) -> None:
 
 def main(workers: int = typer.Option(2, help="Local Dask worker processes of the sweep."),
          seeds: Optional[list[int]] = typer.Option(None, "--seeds", help="Only the runs of these seeds (repeatable)."),
+         stages: Optional[list[str]] = typer.Option(None, "--stages", help="Only the training stages matching this glob (repeatable)."),
          tiny: bool = typer.Option(False, "--tiny", help="Tiny params (minutes): checks the benchmark, times nothing useful."),
          fresh_clone: bool = typer.Option(False, "--fresh-clone", help="Also time `make repro` in a fresh clone."),
          keep: Optional[Path] = typer.Option(None, "--keep", help="Work in this directory and keep it (default: a temporary one).")) -> None:
     sys.path.insert(0, str(Path.cwd()))
-    from pipeline.sweep.stale import load_stages
+    from pipeline.sweep.stale import load_stages, select
 
     root = Path.cwd()
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="bench_sweep_"))
@@ -69,6 +71,7 @@ def main(workers: int = typer.Option(2, help="Local Dask worker processes of the
         specs, upstream = load_stages(base)
         if seeds:
             specs = [s for s in specs if any(s.name.endswith(f"-{seed}") for seed in seeds)]
+        specs = select(specs, stages)
         names = [s.name for s in specs]
         upstream_s = _time(["dvc", "repro", *upstream], base)
         print(f"upstream stages ({len(upstream)}: simulate, preprocess, reference), dvc repro: {upstream_s:.1f} s", flush=True)

@@ -79,7 +79,8 @@ def _sweep(root, todo, address, workers, runs_per_gpu, use_gpu, worker_root, con
     if address is None:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         os.environ.setdefault("MKL_NUM_THREADS", "1")
-        with dask.config.set({"distributed.worker.daemon": False}):
+        # workers may start processes (the runs); no statistical profiler beside the runs (it costs CPU)
+        with dask.config.set({"distributed.worker.daemon": False, "distributed.worker.profile.enabled": False}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address=":0")  # on 127.0.0.1, a free port
         client = Client(cluster)

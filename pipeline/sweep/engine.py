@@ -286,21 +286,28 @@ class Driver:
         self.outcomes = {s.name: Outcome(s.name, log=str(Path(s.run_dir) / LOG)) for s in specs}
         self.estimate = getattr(view, "estimate", None)  # StageSpec -> seconds (from run.json), or None
 
-    def run(self, poll_s: float = 0.5) -> dict[str, Outcome]:
+    def run(self, poll_s: float = 1.0) -> dict[str, Outcome]:
+        from distributed import wait
+
         futures = {}
-        # the longest runs first (priority: the estimated wall time), so that the last ones to finish are short
-        for s in self.specs:
-            priority = int(self.estimate(s) or 0) if self.estimate is not None else 0
+        # the longest runs first, so that the last ones to finish are short: submitted in that order (the
+        # scheduler hands a task to an idle worker as it arrives) and with that priority (for the queue)
+        def priority(s: StageSpec) -> int:
+            return int(self.estimate(s) or 0) if self.estimate is not None else 0
+
+        for s in sorted(self.specs, key=priority, reverse=True):
             future = self.client.submit(run_stage, asdict(s), self.worker_root, self.sweep_id, self.runs_per_gpu,
                                         self.use_gpu, key=f"sweep-{s.name}-{self.sweep_id}", pure=False, retries=0,
-                                        priority=priority)
+                                        priority=priority(s))
             futures[future] = s
         pending = set(futures)
         while pending:
-            done = {f for f in pending if f.done()}
+            # block until a run ends, or poll_s passes (the view's refresh): no busy polling beside the runs
+            try:
+                done = set(wait(list(pending), timeout=poll_s, return_when="FIRST_COMPLETED").done)
+            except TimeoutError:
+                done = set()
             pending -= done
-            if not done:
-                time.sleep(poll_s)
             finished = [s for s in (self._result(futures[f], f) for f in done) if s is not None]
             if finished:
                 self._commit(finished)
@@ -355,7 +362,6 @@ def run_upstream(root: Path, names: list[str], stale: set[str], echo: Any = prin
     if not targets:
         return
     echo(f"dvc repro of {len(targets)} stale upstream stage(s): {', '.join(targets[:6])}{' …' if len(targets) > 6 else ''}")
-    proc = subprocess.run(["dvc", "repro", *targets], cwd=root, text=True, capture_output=True)
+    proc = subprocess.run(["dvc", "repro", *targets], cwd=root)  # its own output and progress bars, as they come
     if proc.returncode != 0:
-        raise SweepError(f"dvc repro of the upstream stages failed (exit {proc.returncode}):\n"
-                         + "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:]))
+        raise SweepError(f"dvc repro of the upstream stages failed (exit {proc.returncode}); its error is above")
