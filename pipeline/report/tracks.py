@@ -50,9 +50,9 @@ def tracks_figure(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: st
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(
-        f"{scenario}: {d['case_id'].n_unique()} cases\n"
-        f"overlap {100 * stats['overlap_share']:.2f} % of frames, yaw-rate change p99 "
-        f"{stats['yaw_change_p99']:.1f} deg/s per frame, lanelets used {100 * stats['lanelet_coverage']:.0f} %",
+        f"{scenario}: {d['case_id'].n_unique()} cases; lanelets used {100 * stats['lanelet_coverage']:.0f} %\n"
+        f"car footprints overlap in {100 * stats['overlap_share']:.2f} % of frames; "
+        f"yaw-rate change p99 {stats['yaw_change_p99']:.1f} deg/s per frame",
         fontsize=9,
     )
     fig.colorbar(sc, ax=ax, shrink=0.8, label="speed (m/s)")
