@@ -9,11 +9,13 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from pipeline.sweep.engine import Driver, read_runs_per_gpu, run_upstream, train_device
+from pipeline.errors import clean_errors
+from pipeline.sweep.engine import Driver, read_gpu_settings, run_upstream
 from pipeline.sweep.stale import SweepError, load_stages, select, stale_names
 from pipeline.sweep.view import SweepView, failure_table
 
 
+@clean_errors
 def main(
     address: Optional[str] = typer.Option(
         None, "--address", help="Scheduler of an existing Dask cluster (tcp://HOST:PORT) whose workers see this "
@@ -51,8 +53,7 @@ def main(
         if not todo:
             console.print("sweep: every training stage is up to date", highlight=False)
             return
-        runs_per_gpu = read_runs_per_gpu(params)
-        use_gpu = not train_device(params).startswith("cpu")
+        runs_per_gpu, use_gpu = read_gpu_settings(params)
         outcomes = _sweep(root, todo, address, workers, runs_per_gpu, use_gpu, worker_root, console)
     except SweepError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False)

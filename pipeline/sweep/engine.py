@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.params import load_params, number
 from pipeline.sweep.stale import StageSpec, SweepError, dvc
 
 LOG = "sweep.log"
@@ -251,27 +252,14 @@ class Outcome:
     device: str = ""
 
 
-def read_runs_per_gpu(params: Path) -> int:
-    """params.yaml ``dask.runs_per_gpu`` (default 1): runs sharing one GPU at a time."""
-    import yaml
-
-    try:
-        value = (yaml.safe_load(params.read_text()) or {}).get("dask", {}) or {}
-    except OSError:
-        return 1
-    n = value.get("runs_per_gpu", 1) if isinstance(value, dict) else 1
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise SweepError(f"params.yaml: dask.runs_per_gpu must be a positive integer, got {n!r}")
-    return n
-
-
-def train_device(params: Path) -> str:
-    import yaml
-
-    try:
-        return str(((yaml.safe_load(params.read_text()) or {}).get("train", {}) or {}).get("device", "auto"))
-    except OSError:
-        return "auto"
+def read_gpu_settings(params: Path) -> tuple[int, bool]:
+    """(params ``dask.runs_per_gpu``, default 1: runs sharing one GPU at a time; whether runs may use a
+    GPU at all: ``train.device`` is not ``cpu``). A bad value is a ParamsError naming the file and key."""
+    p = load_params(params)
+    dask_section = p.get("dask") if isinstance(p.get("dask"), dict) else {}
+    per_gpu = number(dask_section.get("runs_per_gpu", 1), "dask.runs_per_gpu", integer=True, low=1, source=str(params))
+    device = str((p.get("train") if isinstance(p.get("train"), dict) else {}).get("device", "auto"))
+    return per_gpu, not device.startswith("cpu")
 
 
 class Driver:

@@ -60,7 +60,7 @@ class SweepView:
         by_method: dict[str, list[float]] = {}
         for s in specs:
             wall = run_wall_s(root / s.run_dir)
-            if wall is not None and len(((_read(root / s.run_dir / "run.json") or {}).get("wall_time_s") or [])) > 0:
+            if wall is not None:
                 by_method.setdefault(s.method, []).append(wall)
         self.estimates = by_method
         self._live: Live | None = None
