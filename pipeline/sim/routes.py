@@ -9,7 +9,9 @@ Everything here is derived from the map with lanelet2 (German vehicle traffic ru
 * the route's driving line is the concatenation of the lanelet centrelines (lanelet2's
   ``centerline``), resampled every ``DS`` metres; a lane change is a smooth (smoothstep)
   blend between the centreline of the lane left and that of the lane joined, over a
-  window of ``LANE_CHANGE_LENGTH`` metres centred on the lateral transition;
+  window of ``LANE_CHANGE_LENGTH`` metres centred on the lateral transition; the line is then a
+  cubic smoothing spline (curvature-continuous, :func:`smooth_line`) so that the vertices of
+  centrelines built from few points do not show as heading kinks;
 * **speed limits** come from ``traffic_rules.speedLimit(lanelet)`` (the maps'
   ``speed_limit`` regulatory elements; km/h in lanelet2, m/s here);
 * **stop lines** are the ref lines of ``all_way_stop`` regulatory elements (MA, EP0),
@@ -26,14 +28,26 @@ from dataclasses import dataclass, field
 import lanelet2
 import numpy as np
 from lanelet2.routing import RelationType
+from scipy.spatial import cKDTree
+from scipy.interpolate import make_smoothing_spline
 from lanelet2.traffic_rules import Locations, Participants
 
 #: Spacing of the resampled driving lines (m).
 DS = 0.25
+#: Shortest wavelength (m) of the curve-cutting line (:func:`cut_offset`): longer than the curves.
+CUT_WAVELENGTH = 45.0
+#: Largest lateral offset of the curve-cutting line from the driving line (m).
+CUT_MAX = 1.5
+#: Clearance kept between a car's side (half width ``VEHICLE_HALF_WIDTH``) and the lanelet bound (m).
+CUT_CLEARANCE = 0.9
+VEHICLE_HALF_WIDTH = 1.05  #: half of the widest simulated car (m)
 #: Length of the blend window of a lane change (m).
 LANE_CHANGE_LENGTH = 24.0
-#: Half-width of the moving average that rounds the kinks where centrelines meet (m).
-SMOOTH_HALF_WIDTH = 1.5
+#: Shortest wavelength (m) that the smoothing spline of a driving line keeps (shorter wiggles,
+#: such as the vertices of centrelines built from a few points, are smoothed away).
+SMOOTH_WAVELENGTH = 12.0
+#: Spacing of the points the smoothing splines are fitted to (m).
+SMOOTH_FIT_STEP = 0.5
 #: Half-width of the moving average applied to the curvature before speed capping (m).
 CURVATURE_SMOOTH_HALF_WIDTH = 3.0
 #: Window of the peak curvature used for speed capping (m); see :func:`peak_curvature`.
@@ -61,6 +75,9 @@ class Route:
     speed_limit: np.ndarray  #: [P] float64, legal limit (m/s)
     lanelet_ranges: tuple[tuple[int, float, float], ...]  #: (lanelet id, s_start, s_end) in m
     stop_s: np.ndarray  #: [K] float64, sorted arc lengths of all-way-stop lines on the route (m)
+    #: [P] float64, lateral offset (m, + left of the driving line) of the curve-cutting line that a
+    #: driver who uses the whole width of the lanelets takes; see :func:`cut_offset`
+    cut: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def length(self) -> float:
@@ -82,6 +99,30 @@ class RoadNetwork:
     routes: list[Route] = field(default_factory=list)
     #: (yielding lanelet id, right-of-way lanelet id) pairs of the map's ``right_of_way`` elements
     yields: frozenset[tuple[int, int]] = frozenset()
+    #: (lanelet id, lanelet id) pairs, both orders, that the routing graph reports as conflicting
+    #: (``RoutingGraph.conflicting``: their areas overlap, e.g. crossing paths in an intersection)
+    conflicts: frozenset[tuple[int, int]] = frozenset()
+    #: ids of lanelets on a cycle of the successor graph (roundabout rings): circulating traffic
+    ring: frozenset[int] = frozenset()
+
+
+def ring_lanelets(lmap: lanelet2.core.LaneletMap, graph: lanelet2.routing.RoutingGraph) -> frozenset[int]:
+    """Ids of the lanelets that lie on a cycle of successors (no lane changes): roundabout rings."""
+    out = set()
+    for ll in lmap.laneletLayer:
+        reach = {x.id for f in graph.following(ll) for x in graph.reachableSet(f, 1e9, 0, False)}
+        if ll.id in reach:
+            out.add(ll.id)
+    return frozenset(out)
+
+
+def conflicting_pairs(lmap: lanelet2.core.LaneletMap, graph: lanelet2.routing.RoutingGraph) -> frozenset[tuple[int, int]]:
+    """Lanelet id pairs (both orders) that ``graph.conflicting`` reports for the map's lanelets."""
+    out = set()
+    for ll in lmap.laneletLayer:
+        for other in graph.conflicting(ll):
+            out |= {(ll.id, other.id), (other.id, ll.id)}
+    return frozenset(out)
 
 
 def right_of_way_pairs(lmap: lanelet2.core.LaneletMap) -> frozenset[tuple[int, int]]:
@@ -179,6 +220,52 @@ class _Track:
         return out
 
 
+def smooth_line(xy: np.ndarray, wavelength: float) -> np.ndarray:
+    """Cubic smoothing spline (curvature-continuous) through a densely sampled polyline, evaluated
+    at its samples; wiggles shorter than ``wavelength`` (m) are damped.
+
+    The spline is fitted to points every ``SMOOTH_FIT_STEP`` m of arc length (the polyline's
+    samples in between add nothing but cost); its penalty weight follows from the transfer
+    function ``1 / (1 + lam h w^4)`` being 1/2 at ``w = 2 pi / wavelength`` (``h`` the fit step).
+    """
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    regular = np.arange(0.0, cum[-1] - 0.5 * SMOOTH_FIT_STEP, SMOOTH_FIT_STEP)
+    knots = np.append(regular, cum[-1])  # no two knots closer than half a step
+    if len(knots) < 5:
+        return xy.copy()
+    fit = np.column_stack([np.interp(knots, cum, xy[:, k]) for k in range(2)])
+    lam = (wavelength / (2.0 * np.pi)) ** 4 / SMOOTH_FIT_STEP
+    return np.column_stack([make_smoothing_spline(knots, fit[:, k], lam=lam)(cum) for k in range(2)])
+
+
+def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet]) -> np.ndarray:
+    """Lateral offset (m, + left) from ``line`` (sampled every ``DS`` m, headings in rad) to the
+    line a driver takes who cuts the curves within the lanelets' width.
+
+    The cutting line is a smoothing spline of wavelength :data:`CUT_WAVELENGTH` through ``line``;
+    its offset is clipped to the room left between the car's side and the nearest bound of the
+    path's lanelets (less :data:`CUT_CLEARANCE`) and to :data:`CUT_MAX`, then smoothed so that
+    its slope stays continuous. On ordinary lanes the room is a few decimetres; on wide lanelets
+    (roundabout rings, wide turns) it is up to ``CUT_MAX``.
+    """
+    if len(line) < 5:
+        return np.zeros(len(line))
+    normal = np.column_stack([-np.sin(heading), np.cos(heading)])
+    wide = smooth_line(line, CUT_WAVELENGTH)
+    offset = ((wide - line) * normal).sum(axis=1)
+    bounds = np.concatenate(
+        [_resample(_polyline(b), DS)[0] for ll in path for b in (ll.leftBound, ll.rightBound)]
+    )
+    room_to_bound, _ = cKDTree(bounds).query(line)
+    room = np.clip(np.minimum(room_to_bound - VEHICLE_HALF_WIDTH - CUT_CLEARANCE, CUT_MAX), 0.0, None)
+    # The room shrinks smoothly (a minimum filter, then averaging) so the clipped offset stays smooth.
+    half = int(round(4.0 / DS))
+    padded = np.pad(room, half, mode="edge")
+    room = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
+    room = _moving_average(room, half)
+    return _moving_average(np.clip(offset, -room, room), half)
+
+
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -247,7 +334,7 @@ def build_route(
         lo, hi = max(c - half, 0.0), min(c + half, total)
         w = _smoothstep((s_par - lo) / max(hi - lo, 1e-9))
         xy = xy + w[:, None] * (tracks[k].at(s_par) - tracks[k - 1].at(s_par))
-    xy = _moving_average(xy, int(round(SMOOTH_HALF_WIDTH / (DS / 4))))
+    xy = smooth_line(xy, SMOOTH_WAVELENGTH)
     # Map parameter -> arc length of the final line, then resample at DS.
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
     s_of_par = lambda p: float(np.interp(p, s_par, cum))  # noqa: E731
@@ -284,6 +371,7 @@ def build_route(
         speed_limit=limit,
         lanelet_ranges=ranges,
         stop_s=stops,
+        cut=cut_offset(line, heading, path),
     )
 
 
@@ -311,6 +399,8 @@ def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
         exits=tuple(ll.id for ll in exits),
         routes=routes,
         yields=right_of_way_pairs(lmap),
+        conflicts=conflicting_pairs(lmap, graph),
+        ring=ring_lanelets(lmap, graph),
     )
 
 
