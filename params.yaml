@@ -22,7 +22,9 @@ simulate:
   seed: 0
   profile: default          # default (small, fast) | paper (Table I's training-sample counts)
   # Simulator knobs (pipeline.sim.simulate.SimConfig; omitted ones keep their defaults there).
-  arrival_rate: 0.12        # Poisson arrivals per entry lanelet (1/s)
+  # Poisson arrivals per entry lanelet (1/s), per task: below the capacity of each junction under the
+  # simulator's yielding rules (one number for all tasks works too).
+  arrival_rate: {MA: 0.05, FT: 0.06, LN: 0.08, ZS2: 0.12, OF: 0.10, EP0: 0.06, GL: 0.05, ZS0: 0.12}
   warmup_s: 40.0            # simulated time before the first case (s)
   max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
   merge_zone: 30.0          # converging vehicles interact within this distance of a shared lanelet (m)

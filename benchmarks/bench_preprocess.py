@@ -42,7 +42,7 @@ def _simulate(raw: Path, maps_dir: Path, scenario: str, short: str, section: dic
     from pipeline.sim.simulate import SimConfig, simulate_scenario
 
     out = simulate_scenario(load_scenario_map(maps_dir, scenario), scenario, profile["train_samples"][short],
-                            profile["val_cases"][short], int(section["seed"]), SimConfig.from_params(section))
+                            profile["val_cases"][short], int(section["seed"]), SimConfig.from_params(section, task=short))
     for split, df in out.items():
         write_tracks(df, raw / split / f"{scenario}_{split}.csv", float_precision=3)
     queue.put({})

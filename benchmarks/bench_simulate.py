@@ -102,7 +102,10 @@ def main(
             for label, checkout in sims:
                 out = root / label
                 n = (int(counts["train_samples"][t.short]), int(counts["val_cases"][t.short]))
-                seconds = _run(checkout, maps_dir, t.scenario, n, seed, section, out)
+                # Per-scenario demand resolved here, so a checkout whose config takes one number runs too.
+                rate = section.get("arrival_rate")
+                own = {**section, "arrival_rate": rate[t.short]} if isinstance(rate, dict) else section
+                seconds = _run(checkout, maps_dir, t.scenario, n, seed, own, out)
                 totals[label] += seconds
                 q = _quality(out, maps_dir, t.scenario)
                 cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",

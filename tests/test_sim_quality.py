@@ -7,7 +7,14 @@ import polars as pl
 import pytest
 
 from pipeline.data.maps import load_scenario_map
-from pipeline.sim.quality import boxes_overlap, lanelet_coverage, overlap_share, route_lanelets, yaw_rate_stats
+from pipeline.sim.quality import (
+    boxes_overlap,
+    lanelet_coverage,
+    overlap_share,
+    route_lanelets,
+    stopped_share_by_quarter,
+    yaw_rate_stats,
+)
 from pipeline.sim.routes import build_network
 
 MAPS = "data/maps"
@@ -62,3 +69,9 @@ def test_lanelet_coverage_of_one_route() -> None:
     assert len(used - set(r.lanelets)) <= 1 and len(used & set(r.lanelets)) >= len(r.lanelets) - 2
     assert cov["n_lanelets"] == len(route_lanelets(lmap, sc)) and 0 < cov["share"] < 1
 
+
+
+def test_stopped_share_by_quarter_follows_case_order() -> None:
+    # 8 cases, one row each: the first four move, the last four stand.
+    df = pl.DataFrame({"case_id": [float(c) for c in range(1, 9)], "vx": [5.0] * 4 + [0.1] * 4, "vy": [0.0] * 8})
+    assert stopped_share_by_quarter(df.sample(fraction=1.0, shuffle=True, seed=1)) == [0.0, 0.0, 1.0, 1.0]

@@ -13,11 +13,14 @@ from pipeline.data.interaction import read_tracks
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.routes import vehicle_rules
 from pipeline.data.interaction import COLUMNS, N_FRAMES, write_tracks
-from pipeline.sim.quality import overlap_share, yaw_rate_stats
-from pipeline.sim.simulate import MAX_TARGETS_PER_CASE, SimConfig, simulate_scenario
-from pipeline.tasks import SCENARIOS as ALL_SCENARIOS
+from pipeline.params import load_params
+from pipeline.sim.quality import overlap_share, stopped_share_by_quarter, yaw_rate_stats
+from pipeline.sim.routes import build_network
+from pipeline.sim.simulate import DT, MAX_TARGETS_PER_CASE, SimConfig, TrafficSim, simulate_scenario, split_rng
+from pipeline.tasks import SCENARIOS as ALL_SCENARIOS, task_by_scenario
 
 MAPS = "data/maps"
+PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 CFG = replace(SimConfig(), warmup_s=20.0)
 N_TRAIN, N_VAL = 40, 4
 SCENARIOS = ["DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"]
@@ -71,20 +74,66 @@ def test_inside_drivable_area(sim) -> None:
     xy = df.select("x", "y").to_numpy()
     inside = np.zeros(len(xy), dtype=bool)
     for path in _lanelet_paths(lmap):
-        inside |= path.contains_points(xy, radius=0.05)
+        # Within 5 cm of a lanelet: the sign of matplotlib's radius follows the polygon's orientation.
+        inside |= path.contains_points(xy, radius=0.05) | path.contains_points(xy, radius=-0.05)
     assert inside.mean() >= 0.99
 
 
-@pytest.mark.parametrize("scenario", SCENARIOS_ALL)
-def test_no_footprint_overlap_and_smooth_yaw(scenario: str) -> None:
-    """Few frames hold two overlapping car footprints (oriented boxes at 90 %), on every scenario:
-    at most 1 % here (seed 1, short warm-up; the issue's target of 0.1 % holds on the default data,
-    not yet on every seed); the yaw rate has no vertex spikes (p99 of its change per frame bounded)."""
-    lmap = load_scenario_map(MAPS, scenario)
-    df = simulate_scenario(lmap, scenario, 240, 1, seed=1, cfg=CFG)["train"]
-    assert overlap_share(df) <= 0.01, overlap_share(df)
+@pytest.fixture(scope="module", params=SCENARIOS_ALL)
+def default_train(request: pytest.FixtureRequest) -> tuple[str, pl.DataFrame]:
+    """The default profile's training tracks of one scenario, as ``dvc repro`` simulates them
+    (params.yaml's counts, seed and knobs, per-task demand included)."""
+    sc = request.param
+    section = load_params(PARAMS)["simulate"]
+    short = task_by_scenario(sc).short
+    cfg = SimConfig.from_params(section, str(PARAMS), short)
+    n = section["profiles"]["default"]["train_samples"][short]
+    lmap = load_scenario_map(MAPS, sc)
+    return sc, simulate_scenario(lmap, sc, n, 1, seed=section["seed"], cfg=cfg)["train"]
+
+
+def test_default_data_has_no_footprint_overlap_and_smooth_yaw(default_train) -> None:
+    """On every scenario of the default profile: at most 0.1 % of frames hold two overlapping car
+    footprints (oriented boxes at 90 %), and the yaw rate has no vertex spikes (p99 of its change
+    per frame bounded; the raw centrelines gave 10-15 deg/s per frame)."""
+    _, df = default_train
+    assert overlap_share(df) <= 0.001, overlap_share(df)
     stats = yaw_rate_stats(df)
-    assert stats["yaw_change_p99"] < 7.0, stats
+    assert stats["yaw_change_p99"] < 8.0, stats
+
+
+def test_default_data_does_not_gridlock(default_train) -> None:
+    """Standing cars (< 0.3 m/s) stay a minority in every quarter of the run and do not pile up over
+    it: a deadlock or demand above a junction's capacity shows as a share that grows to 1."""
+    _, df = default_train
+    quarters = stopped_share_by_quarter(df)
+    assert max(quarters) <= 0.5, quarters
+    assert quarters[3] <= quarters[0] + 0.25, quarters
+
+
+@pytest.mark.parametrize("scenario", ["DR_USA_Intersection_GL", "DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"])
+def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> None:
+    """No car stands inside one of its route's conflict clusters for more than 3 s unless it is
+    queued (its leader's bumper within 8 m): a granted car clears the cluster."""
+    section = load_params(PARAMS)["simulate"]
+    cfg = SimConfig.from_params(section, str(PARAMS), task_by_scenario(scenario).short)
+    net = build_network(load_scenario_map(MAPS, scenario), scenario)
+    sim = TrafficSim(net, cfg, split_rng(5, scenario, "train"), n_worlds=4)
+    t = sim.tab
+    standing = np.zeros(len(sim.active))
+    worst = 0.0
+    for _ in range(int(240 / DT)):
+        idx, grp = sim._active_group()
+        gap = sim._interact(grp, grp)[0] if len(idx) else np.zeros(0)
+        sim.step()
+        s, half = sim.s[idx], 0.5 * sim.length[idx]
+        start, end = t.cluster_start[sim.route[idx]], t.cluster_end[sim.route[idx]]
+        inside = (((s + half)[:, None] > start) & ((s - half)[:, None] < end)).any(axis=1)
+        alone = inside & (sim.v[idx] < 0.3) & (gap > 8.0) & sim.active[idx]
+        standing[idx] = np.where(alone, standing[idx] + DT, 0.0)
+        worst = max(worst, float(standing.max()))
+        standing[~sim.active] = 0.0
+    assert worst <= 3.0, worst
 
 
 def test_longitudinal_acceleration_bounds(sim) -> None:

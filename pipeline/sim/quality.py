@@ -3,6 +3,7 @@
 * :func:`overlap_share`: share of frames (case, frame) in which two cars' oriented footprints
   overlap (separating-axis test on boxes shrunk to ``shrink`` of length and width);
 * :func:`yaw_rate_stats`: percentiles of the yaw rate and of its frame-to-frame change;
+* :func:`stopped_share_by_quarter`: share of standing cars per quarter of the cases (gridlock);
 * :func:`lanelet_coverage`: which lanelets on an entry-exit route of the routing graph carry traffic.
 
 Input frames have the INTERACTION columns (``case_id, track_id, frame_id, x, y, vx, vy, psi_rad,
@@ -71,6 +72,21 @@ def overlap_share(df: pl.DataFrame, shrink: float = 0.9) -> float:
     """Share of frames (case, frame) holding two cars whose footprints overlap (0..1)."""
     n_frames = df.select("case_id", "frame_id").n_unique()
     return len(overlapping_frames(df, shrink)) / max(n_frames, 1)
+
+
+def stopped_share_by_quarter(df: pl.DataFrame, max_speed: float = 0.3) -> list[float]:
+    """Share (0..1) of car rows slower than ``max_speed`` (m/s) in each quarter of the cases, in
+    case-id order (a split's cases follow simulated time): a jam that grows over a run (gridlock)
+    shows as rising quarters. Cases are weighted equally within a quarter."""
+    per_case = (
+        df.with_columns(slow=(pl.col("vx") ** 2 + pl.col("vy") ** 2) < max_speed**2)
+        .group_by("case_id")
+        .agg(pl.col("slow").mean())
+        .sort("case_id")["slow"]
+        .to_numpy()
+    )
+    k = len(per_case)
+    return [float(per_case[i * k // 4 : (i + 1) * k // 4].mean()) if (i + 1) * k // 4 > i * k // 4 else 0.0 for i in range(4)]
 
 
 def yaw_rates(df: pl.DataFrame, min_speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

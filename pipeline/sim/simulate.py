@@ -11,7 +11,8 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   pair; lane changes are smooth blends between centrelines; every driving line is a cubic
   smoothing spline (curvature-continuous, no heading kinks at centreline vertices). On the shared
   ZS map, ZS0 keeps the westbound routes (northern carriageway) and ZS2 the eastbound ones.
-* **Arrivals**: a Poisson process per entry lanelet (``arrival_rate`` vehicles/s); an arrival
+* **Arrivals**: a Poisson process per entry lanelet (``arrival_rate`` vehicles/s, one number or one
+  per task in params.yaml: the busy junctions get less demand than they could not clear); an arrival
   picks a route from that entry uniformly and waits until the entry is clear: gap to the
   nearest vehicle ahead on the route at least ``s0 + v T``, and the newcomer must not appear
   closer than ``s0 + v T`` ahead of any vehicle (as a virtual leader, see below). At most one
@@ -29,9 +30,14 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   leaders), so arrivals at a merge are ordered by who is nearer to it and the later one brakes
   early and within ``max_decel``. Right of way (``right_of_way`` elements): a yielding vehicle
   waits before the shared lanelet while a priority vehicle would reach it within
-  ``accept_gap`` s (gap acceptance), unless it can no longer stop; a priority vehicle ignores a
-  yielding one only while that one waits. A hard limit (a safety net that rarely acts) keeps
-  every vehicle at least 0.3 m behind a leader on the shared lanelets or at the merge point.
+  ``accept_gap`` s (gap acceptance), unless it can no longer stop; a priority vehicle counts a
+  yielding one as a virtual leader only while that one moves (>= 1 m/s) or is at the shared
+  lanelet, never while it waits. Not virtual leaders either: a vehicle waiting before a conflict
+  cluster that lies before the shared lanelet, and one not yet at a conflict zone that precedes
+  the shared lanelet (the zone's grant orders the two). Two vehicles projected just ahead of each
+  other (side by side at a merge) are mutual leaders; only the one further behind follows. A hard
+  limit (a safety net that rarely acts) keeps every vehicle at least 0.3 m behind a leader on the
+  shared lanelets or at the merge point.
 * **Speed caps**: the speed limit of the lanelet (``speed_limit`` regulatory elements) and the
   curvature (lateral acceleration at most ``max_lateral_accel`` using the peak curvature over
   about 1 m, :func:`pipeline.sim.routes.peak_curvature`), as a braking-feasible envelope so vehicles
@@ -42,19 +48,25 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   conflict zones below (first to arrive).
 * **Conflict zones**: where two routes' driving lines come within ``CONFLICT_DIST`` (plus their
   curve-cutting offsets) on lanelets that the routing graph reports as conflicting
-  (``RoutingGraph.conflicting``), outside their shared lanelets (and outside the approach to a
-  roundabout ring, which the merge logic above handles), the routes have a conflict zone; a
-  route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. A vehicle yields before the
-  cluster (or, once past its entry, before the zone) while another vehicle holds the zone (is in
-  it, or can no longer stop before it) or has precedence and is ready to go (not queued):
-  precedence from the map's ``right_of_way`` elements (a yielding vehicle waits while the other
-  would arrive within ``accept_gap`` s), else for the roundabout ring over entering or crossing
-  traffic, else first to arrive (arrival times latched ``APPROACH_DIST`` m before the cluster,
-  ties to the smaller vehicle id). A vehicle does not enter a cluster whose exit is blocked
-  (its leader slower than ``BOX_LEADER_SPEED`` with no room beyond), so queues do not close
-  cycles through an intersection; newcomers spawn slow enough to stop before their first
-  cluster and never next to a car of another route passing their entry. IDM braking is capped at ``max_decel``
-  (6 m/s^2); a vehicle commits to a zone when stopping would need more than ``COMMIT_DECEL``.
+  (``RoutingGraph.conflicting``), except at the same place of a lanelet run both drive (within
+  ``SHARED_TOL``; a crossing with a later part of the other route stays a zone) and on the
+  approach to a roundabout ring (which the merge logic above handles), the routes have a
+  conflict zone; a route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. Entry
+  into a cluster is a grant, recomputed every step (:meth:`TrafficSim._conflict_wait`): a vehicle
+  inside a cluster, or unable to stop before it braking at ``COMMIT_DECEL``, holds every zone of
+  the cluster it has not cleared; a claimant (within ``APPROACH_DIST`` of the cluster) is granted
+  when no zone of its cluster is held by another vehicle, its exit has room (the box rule: its
+  leader faster than ``BOX_LEADER_SPEED`` or room for the car beyond the cluster; not on a
+  roundabout ring, whose circulating cars must always be able to reach their exit), no
+  priority vehicle (map ``right_of_way``, else the ring) that is ready to go would reach a zone
+  within ``accept_gap`` s, and no conflicting claimant that precedes it is granted. Precedence
+  among claimants is first to arrive (arrival times latched before the cluster, ties to the
+  smaller vehicle id), a strict total order, so the greedy grant is well defined and the first
+  claimant of every conflict group whose exit has room goes; a claimant that is not granted
+  waits before the cluster and holds nothing. Newcomers spawn slow enough to stop before their
+  first cluster, never next to a car of another route passing their entry, and never inside a
+  cluster that a conflicting car holds or approaches. IDM braking is capped at ``max_decel``
+  (6 m/s^2).
 * **Lateral motion**: a per-vehicle share (uniform 0..1) of the route's curve-cutting offset
   (:func:`pipeline.sim.routes.cut_offset`: a long-wavelength smoothing spline, clipped to the room
   the lanelets' width leaves, up to ``CUT_MAX`` m on wide lanelets such as roundabout rings), plus
@@ -77,10 +89,11 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 
 Limits: routes are the shortest path of each entry-exit pair only (no alternative lane-level
 routes, no discretionary or MOBIL lane changes), so turn pockets that no shortest path uses stay
-empty; at high demand intersections congest (the conflict rules are conservative), and over
-long runs GL can gridlock (queues through the intersection close a cycle). No
-pedestrians or cyclists, constant demand, equal demand on every
-entry lanelet, no traffic lights. On ZS0 the whole westbound carriageway (which bows south to
+empty; the conflict rules are conservative (a claimant waits for the whole cluster), so a
+junction's capacity is below a real one's and the per-task demand in params.yaml is set below it
+(at 0.12 arrivals/s per entry, MA, EP0 and GL run at about 60 % standing cars and FT's ring
+fills up). No pedestrians or cyclists, constant demand, equal demand on every entry lanelet of
+a scenario, no traffic lights. On ZS0 the whole westbound carriageway (which bows south to
 y ~ 951 m mid-map) carries traffic, so only ~45 % of ZS0's targets fall in the y ~ 958-966 m
 band of the real data (median ~958 m); ZS2's match their band (y ~ 938-951 m). Randomness: one
 ``numpy.random.Generator`` per (seed, scenario, split), so outputs are byte-identical for a
@@ -100,7 +113,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.data.interaction import N_FRAMES
 from pipeline.errors import clip
-from pipeline.params import ParamsError, number
+from pipeline.params import ParamsError, check_keys, number
+from pipeline.tasks import TASKS
 from pipeline.sim.routes import CUT_MAX, DS, RoadNetwork, Route, build_network, speed_cap
 
 DT = 0.1  #: simulation step (s), the INTERACTION frame interval
@@ -125,7 +139,7 @@ COMMIT_DECEL = 5.0  #: a vehicle that would need more than this to stop before a
 class SimConfig:
     """Knobs of the simulator (units in the names' comments); see ``simulate:`` in params.yaml."""
 
-    arrival_rate: float = 0.12  #: Poisson arrivals per entry lanelet (1/s)
+    arrival_rate: float = 0.06  #: Poisson arrivals per entry lanelet (1/s); params.yaml sets it per task
     warmup_s: float = 40.0  #: simulated time before the first case (s)
     lookahead: float = 60.0  #: leader search distance along the route (m)
     merge_zone: float = 30.0  #: distance before a shared lanelet within which converging vehicles interact (m)
@@ -147,14 +161,24 @@ class SimConfig:
     windows_per_world: int = 16  #: cases aimed at per world when choosing the number of worlds
 
     @classmethod
-    def from_params(cls, section: dict[str, Any], source: str = "params.yaml") -> SimConfig:
+    def from_params(cls, section: dict[str, Any], source: str = "params.yaml", task: str | None = None) -> SimConfig:
         """Config from the ``simulate`` params section (keys named like the fields; the stage's own keys
-        are not read here). Each value is checked against :data:`_RANGES`; :class:`ParamsError` names it."""
+        are not read here). Each value is checked against :data:`_RANGES`; :class:`ParamsError` names it.
+
+        ``arrival_rate`` may be one number or a mapping from task short name (``MA``, ``FT``, ...) to a
+        number (per-scenario demand); a mapping needs ``task``, the short name of the scenario simulated."""
         kw: dict[str, Any] = {}
         for f in fields(cls):
             if f.name not in section:
                 continue
             value, key = section[f.name], f"simulate.{f.name}"
+            if f.name == "arrival_rate" and isinstance(value, dict):
+                shorts = [t.short for t in TASKS]
+                check_keys(value, shorts, key, source)
+                if task is None or task not in value:
+                    raise ParamsError(f"{source}: {key} has no entry for task {task}; expected a number per task: "
+                                      + ", ".join(shorts))
+                value, key = value[task], f"{key}.{task}"
             low, high, low_open = _RANGES[f.name]
             if isinstance(f.default, tuple):
                 if not isinstance(value, (list, tuple)) or len(value) != 2:
@@ -634,7 +658,7 @@ class TrafficSim:
                 key, rev = ii * n + jj, jj * n + ii
                 pos = np.minimum(np.searchsorted(key, rev), len(key) - 1)
                 mutual = (key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos])
-                x = d_all - d_all[pos]
+                x = np.where(mutual, d_all - np.where(mutual, d_all[pos], 0.0), 0.0)
                 drop = mutual & ((x < 0) | ((x == 0) & (ii < jj)))
                 d_all[drop], d_hard[drop] = np.inf, np.inf
             best = np.full(n, np.inf)
@@ -712,7 +736,7 @@ class TrafficSim:
         committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
         claimant = has & ~committed & (to_stop < APPROACH_DIST)
         queued = (gap < self.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
-        room = gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0
+        room = np.where(has, gap - (np.where(has, exit_, 0.0) + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
         ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
         box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
         ii, jj = _same_world_pairs(g.w, g.w, self.n_worlds)
@@ -722,7 +746,6 @@ class TrafficSim:
         entry_i, entry_j = entry[ii], entry[jj]
         fj, rj, vj = front[jj], rear[jj], g.v[jj]
         blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
-        hold_any = np.zeros(len(ii), dtype=bool)
         contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
         for z in t.zone:
             ea = z["ea"][ra, rb]
@@ -734,7 +757,6 @@ class TrafficSim:
             eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
             priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj]
             blocked |= holds | priority
-            hold_any |= holds
             contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
         free = claimant & box_ok
         np.logical_and.at(free, ii, ~blocked)
@@ -755,7 +777,6 @@ class TrafficSim:
             granted |= win
             undecided &= ~(win | lost)
         stop = claimant & ~granted
-        self._why = dict(idx=idx, bi=ii[blocked], bj=jj[blocked], bh=hold_any[blocked], ci=ci, cj=cj, claimant=claimant, box_ok=box_ok, granted=granted, committed=committed)
         wait[stop] = np.maximum(to_stop[stop], 0.0)
         return wait
 

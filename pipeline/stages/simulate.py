@@ -59,15 +59,16 @@ def main(
     shorts = [t.short for t in TASKS]
     for key in ("train_samples", "val_cases"):
         check_keys(counts.get(key, {}), shorts, f"simulate.profiles.{profile}.{key}", source)
-    cfg = SimConfig.from_params(section, source)
     console = Console()
     scenarios = [scenario] if scenario else list(SCENARIOS)
     for sc in scenarios:
         task_by_scenario(sc)
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written
     claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")])
+    configs = {sc: SimConfig.from_params(section, source, task_by_scenario(sc).short) for sc in scenarios}
     for sc in scenarios:
         short = task_by_scenario(sc).short
+        cfg = configs[sc]
         try:
             n_train = counts["train_samples"][short]
             n_val = counts["val_cases"][short]
