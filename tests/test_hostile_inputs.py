@@ -512,6 +512,17 @@ def test_arrival_rate_must_be_positive(value) -> None:
         SimConfig.from_params({"arrival_rate": value})
 
 
+def test_arrival_rate_per_task_is_checked() -> None:
+    rates = {"MA": 0.05, "FT": 0.06}
+    assert SimConfig.from_params({"arrival_rate": rates}, task="FT").arrival_rate == 0.06
+    with pytest.raises(ParamsError, match=r"simulate.arrival_rate has no entry for task GL; expected a number per task"):
+        SimConfig.from_params({"arrival_rate": rates}, task="GL")
+    with pytest.raises(ParamsError, match=r"simulate.arrival_rate.MA is 0; expected a number > 0"):
+        SimConfig.from_params({"arrival_rate": {**rates, "MA": 0}}, task="MA")
+    with pytest.raises(ParamsError, match=r"unknown key simulate.arrival_rate.XX"):
+        SimConfig.from_params({"arrival_rate": {**rates, "XX": 0.1}}, task="MA")
+
+
 def test_simulate_seed_must_be_an_integer(tmp_path: Path) -> None:
     params = params_file(tmp_path, simulate={**load_params(ROOT / "params.yaml")["simulate"], "seed": 1.7,
                                              "out_dir": str(tmp_path / "sim")})
