@@ -10,7 +10,7 @@ the yaw rate's p99 and the p99 of its change per frame, and the share of the rou
 entry-exit lanelets that carry traffic (:mod:`pipeline.sim.quality`), then the total time ratio.
 The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
 
-    python benchmarks/bench_simulate.py --base /tmp/sim-base
+    python benchmarks/bench_simulate.py --base /tmp/sim-base --base-own-params
     python benchmarks/bench_simulate.py --only GL --only FT
 """
 from __future__ import annotations
@@ -65,7 +65,7 @@ def _run(checkout: Path, maps_dir: Path, scenario: str, counts: tuple[int, int],
 def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
     from pipeline.data.interaction import read_tracks
     from pipeline.data.maps import load_scenario_map
-    from pipeline.sim.quality import lanelet_coverage, overlap_share, yaw_rate_stats
+    from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
 
     df = read_tracks(out / "train" / f"{scenario}_train.csv")
     stats = yaw_rate_stats(df)
@@ -74,6 +74,7 @@ def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
         "yaw_p99": stats["yaw_rate_p99"],
         "yaw_change_p99": stats["yaw_change_p99"],
         "coverage": float(lanelet_coverage(df, load_scenario_map(maps_dir, scenario), scenario)["share"]),
+        "stopped": stopped_share_by_quarter(df),
     }
 
 
@@ -83,17 +84,23 @@ def main(
     only: Optional[list[str]] = typer.Option(None, "--only", help="Task short names (default: all)."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the CSVs under this folder."),
     params: Path = typer.Option(ROOT / "params.yaml", "--params", help="Parameters file."),
+    base_own_params: bool = typer.Option(
+        False, "--base-own-params", help="Run the --base checkout with the simulator knobs of its own params.yaml."
+    ),
 ) -> None:
     """Time and score the simulator(s) on every scenario of ``profile``."""
     p = load_params(params)
-    section = {k: v for k, v in get(p, "simulate").items() if k not in ("out_dir", "seed", "profile", "profiles")}
+    knobs = lambda q: {k: v for k, v in get(q, "simulate").items() if k not in ("out_dir", "seed", "profile", "profiles")}  # noqa: E731
+    section = knobs(p)
+    sections = {"new": section, "old": knobs(load_params(base / "params.yaml")) if base and base_own_params else section}
     counts = get(p, f"simulate.profiles.{profile}")
     seed = int(get(p, "simulate.seed"))
     maps_dir = (ROOT / get(p, "data.maps_dir")).resolve()
     tasks = [t for t in TASKS if not only or t.short in only]
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
-    table = Table("task", *[f"{label} {col}" for label, _ in sims for col in ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %")])
+    columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4")
+    table = Table("task", *[f"{label} {col}" for label, _ in sims for col in columns])
     totals = {label: 0.0 for label, _ in sims}
     with tempfile.TemporaryDirectory() as tmp:
         root = keep or Path(tmp)
@@ -103,13 +110,14 @@ def main(
                 out = root / label
                 n = (int(counts["train_samples"][t.short]), int(counts["val_cases"][t.short]))
                 # Per-scenario demand resolved here, so a checkout whose config takes one number runs too.
-                rate = section.get("arrival_rate")
-                own = {**section, "arrival_rate": rate[t.short]} if isinstance(rate, dict) else section
+                mine = sections[label]
+                rate = mine.get("arrival_rate")
+                own = {**mine, "arrival_rate": rate[t.short]} if isinstance(rate, dict) else mine
                 seconds = _run(checkout, maps_dir, t.scenario, n, seed, own, out)
                 totals[label] += seconds
                 q = _quality(out, maps_dir, t.scenario)
                 cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",
-                          f"{100 * q['coverage']:.0f}"]
+                          f"{100 * q['coverage']:.0f}", f"{100 * q['stopped'][0]:.0f}→{100 * q['stopped'][3]:.0f}"]
             table.add_row(t.short, *cells)
             console.print(f"{t.short} done", highlight=False)
     console.print(table)

@@ -49,3 +49,31 @@ def test_speed_limits_and_stop_lines() -> None:
         assert np.all(env**2 * np.abs(r.curvature) <= 2.5 + 1e-6)
     ft = build_network(load_scenario_map(MAPS, "DR_USA_Roundabout_FT"), "DR_USA_Roundabout_FT")
     assert all(len(r.stop_s) == 0 for r in ft.routes) and ft.yields
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.short)
+def test_lane_changes_never_cross_a_solid_line(task) -> None:
+    """Every lane change a route makes joins lanelets that lanelet2 lists as left/right neighbours
+    with a lane change allowed (``RoutingGraph.left/right``), and their shared boundary is not a
+    solid line (no ``solid`` or ``solid_solid`` subtype). The routes make such changes on six of the
+    eight maps (MA 16, LN 36, ZS2 8, EP0 16, GL 14, ZS0 15 lanelet pairs; none on FT and OF)."""
+    import lanelet2
+    from lanelet2.routing import RelationType
+
+    from pipeline.sim.routes import vehicle_rules
+
+    lmap = load_scenario_map(MAPS, task.scenario)
+    graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
+    net = build_network(lmap, task.scenario)
+    for r in net.routes:
+        for a_id, b_id in zip(r.lanelets[:-1], r.lanelets[1:]):
+            a, b = lmap.laneletLayer[a_id], lmap.laneletLayer[b_id]
+            rel = graph.routingRelation(a, b)
+            if rel == RelationType.Successor:
+                continue
+            assert rel in (RelationType.Left, RelationType.Right), (a_id, b_id, rel)
+            allowed = graph.left(a) if rel == RelationType.Left else graph.right(a)
+            assert allowed is not None and allowed.id == b_id, (a_id, b_id)
+            shared = a.leftBound if rel == RelationType.Left else a.rightBound
+            subtype = shared.attributes["subtype"] if "subtype" in shared.attributes else ""
+            assert "solid" not in subtype, (a_id, b_id, subtype)

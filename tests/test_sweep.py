@@ -287,3 +287,18 @@ def test_the_live_view_counts_runs_tasks_and_an_eta(tmp_path: Path) -> None:
     Console(file=table, width=200).print(failure_table(outcomes))
     assert "train@der-8-3" in table.getvalue() and "runs/der/bs8/seed3/sweep.log" in table.getvalue()
     assert "error: boom" in table.getvalue()
+
+
+def test_upstream_repro_names_every_upstream_stage(monkeypatch, tmp_path: Path) -> None:
+    """A stale simulate stage makes preprocess stale only once it has run (``dvc status`` compares
+    deps with the files on disk), so the sweep's upstream ``dvc repro`` must name every upstream
+    stage, not only those stale before it starts; with none stale it runs nothing."""
+    from pipeline.sweep import engine
+
+    calls: list[list[str]] = []
+    monkeypatch.setattr(engine.subprocess, "run", lambda args, cwd: calls.append(args) or subprocess.CompletedProcess(args, 0))
+    names = ["simulate@A", "preprocess@A", "reference"]
+    engine.run_upstream(tmp_path, names, {"simulate@A"}, echo=lambda m: None)
+    assert calls == [["dvc", "repro", *names]]
+    engine.run_upstream(tmp_path, names, {"train@x"}, echo=lambda m: None)
+    assert len(calls) == 1

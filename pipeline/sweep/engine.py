@@ -345,11 +345,18 @@ class Driver:
 
 
 def run_upstream(root: Path, names: list[str], stale: set[str], echo: Any = print) -> None:
-    """``dvc repro`` of the stale upstream stages (simulate, preprocess, reference), in the driver."""
-    targets = [n for n in names if n in stale]
-    if not targets:
+    """``dvc repro`` of the upstream stages (simulate, preprocess, reference) when any is stale, in the driver.
+
+    All of them are named, not only those stale now: ``dvc status`` compares each stage's deps with
+    the files on disk, so a stage downstream of a stale one (preprocess after simulate) looks up to
+    date until its upstream has run; ``dvc repro`` skips the stages that stay unchanged.
+    """
+    stale_now = [n for n in names if n in stale]
+    if not stale_now:
         return
-    echo(f"dvc repro of {len(targets)} stale upstream stage(s): {', '.join(targets[:6])}{' …' if len(targets) > 6 else ''}")
+    targets = list(names)
+    echo(f"dvc repro of the upstream stages ({len(stale_now)} stale now: "
+         f"{', '.join(stale_now[:6])}{' …' if len(stale_now) > 6 else ''})")
     proc = subprocess.run(["dvc", "repro", *targets], cwd=root)  # its own output and progress bars, as they come
     if proc.returncode != 0:
         raise SweepError(f"dvc repro of the upstream stages failed (exit {proc.returncode}); its error is above")
