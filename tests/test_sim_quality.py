@@ -2,12 +2,14 @@
 lanelet coverage."""
 from __future__ import annotations
 
+import lanelet2
 import numpy as np
 import polars as pl
 import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.quality import (
+    MIN_COVERAGE_LENGTH,
     boxes_overlap,
     lanelet_coverage,
     overlap_share,
@@ -66,8 +68,10 @@ def test_lanelet_coverage_of_one_route() -> None:
     cov = lanelet_coverage(_frame(rows), lmap, sc)
     used = {lid for lid, n in cov["counts"].items() if n}
     # Overlapping lanelets (intersection interiors) may catch a few samples of a neighbour.
-    assert len(used - set(r.lanelets)) <= 1 and len(used & set(r.lanelets)) >= len(r.lanelets) - 2
-    assert cov["n_lanelets"] == len(route_lanelets(lmap, sc)) and 0 < cov["share"] < 1
+    counted = {lid for lid in r.lanelets if lanelet2.geometry.length2d(lmap.laneletLayer[lid]) >= MIN_COVERAGE_LENGTH}
+    assert len(used - counted) <= 1 and len(used & counted) >= len(counted) - 2
+    long_enough = [ll for ll in route_lanelets(lmap, sc) if lanelet2.geometry.length2d(ll) >= MIN_COVERAGE_LENGTH]
+    assert cov["n_lanelets"] == len(long_enough) and 0 < cov["share"] < 1
 
 
 

@@ -14,7 +14,7 @@ from pipeline.data.maps import load_scenario_map
 from pipeline.sim.routes import vehicle_rules
 from pipeline.data.interaction import COLUMNS, N_FRAMES, write_tracks
 from pipeline.params import load_params
-from pipeline.sim.quality import overlap_share, stopped_share_by_quarter, yaw_rate_stats
+from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
 from pipeline.sim.routes import build_network
 from pipeline.sim.simulate import DT, MAX_TARGETS_PER_CASE, SimConfig, TrafficSim, simulate_scenario, split_rng
 from pipeline.tasks import SCENARIOS as ALL_SCENARIOS, task_by_scenario
@@ -109,6 +109,14 @@ def test_default_data_does_not_gridlock(default_train) -> None:
     quarters = stopped_share_by_quarter(df)
     assert max(quarters) <= 0.5, quarters
     assert quarters[3] <= quarters[0] + 0.25, quarters
+
+
+def test_default_data_drives_every_route_lanelet(default_train) -> None:
+    """Every lanelet on an entry-exit path of the routing graph (at least 2 m long: shorter ones are
+    connector stubs a car crosses between two frames) carries at least one training track."""
+    sc, df = default_train
+    cov = lanelet_coverage(df, load_scenario_map(MAPS, sc), sc)
+    assert cov["share"] == 1.0, cov["empty"]
 
 
 @pytest.mark.parametrize("scenario", ["DR_USA_Intersection_GL", "DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"])

@@ -183,9 +183,15 @@ def lanelet_track_counts(
     return out
 
 
+#: Lanelets shorter than this (m) are connector stubs (lane-change and split joints, 0.1-1.4 m on
+#: these maps) that a car crosses between two frames; :func:`lanelet_coverage` leaves them out.
+MIN_COVERAGE_LENGTH = 2.0
+
+
 def lanelet_coverage(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: str, min_tracks: int = 1) -> dict[str, object]:
-    """Share of :func:`route_lanelets` with at least ``min_tracks`` tracks on them, and the ids without."""
-    lls = route_lanelets(lmap, scenario)
+    """Share of :func:`route_lanelets` (at least :data:`MIN_COVERAGE_LENGTH` m long) with at least
+    ``min_tracks`` tracks on them, and the ids without."""
+    lls = [ll for ll in route_lanelets(lmap, scenario) if lanelet2.geometry.length2d(ll) >= MIN_COVERAGE_LENGTH]
     counts = lanelet_track_counts(df, lls)
     empty = sorted(lid for lid, n in counts.items() if n < min_tracks)
     return {"share": 1.0 - len(empty) / max(len(lls), 1), "n_lanelets": len(lls), "empty": empty, "counts": counts}

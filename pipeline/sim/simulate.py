@@ -310,14 +310,24 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
     ranges = [sorted(r.lanelet_ranges, key=lambda x: (x[1], x[2])) for r in routes]
     by_id = [{lid: (a, b) for lid, a, b in rr} for rr in ranges]
 
+    approach: dict[tuple[int, float], set[int]] = {}
+
     def before(ia: int, s0: float) -> set[int]:
         """Lanelets of route ia that end where position s0 begins (its approach)."""
-        return {lid for lid, a, b in ranges[ia] if abs(b - s0) < 1.0 and a < s0 - 1e-6}
+        key = (ia, s0)
+        if key not in approach:
+            approach[key] = {lid for lid, a, b in ranges[ia] if abs(b - s0) < 1.0 and a < s0 - 1e-6}
+        return approach[key]
 
     runs: dict[tuple[int, int], list[list[float]]] = {}
+    keys = [set(rb) for rb in by_id]
     for ia, ra in enumerate(by_id):
         for ib, rb in enumerate(by_id):
-            shared = sorted((ra[lid][0], ra[lid][1], rb[lid][0], rb[lid][1]) for lid in ra.keys() & rb.keys())
+            common = keys[ia] & keys[ib]
+            if not common:
+                runs[ia, ib] = []
+                continue
+            shared = sorted((ra[lid][0], ra[lid][1], rb[lid][0], rb[lid][1]) for lid in common)
             out: list[list[float]] = []
             for a0, a1, b0, b1 in shared:
                 off = a0 - b0
@@ -326,10 +336,13 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
                 else:
                     out.append([off, b0, b1, a0])
             for run in out:
-                pa, pb = before(ia, run[3]), before(ib, run[1])
-                a_yields = any((x, y) in yields for x in pa for y in pb)
-                b_yields = any((y, x) in yields for x in pa for y in pb)
-                run.append(float(b_yields and not a_yields) - float(a_yields and not b_yields))
+                prio = 0.0
+                if yields:
+                    pa, pb = before(ia, run[3]), before(ib, run[1])
+                    a_yields = any((x, y) in yields for x in pa for y in pb)
+                    b_yields = any((y, x) in yields for x in pa for y in pb)
+                    prio = float(b_yields and not a_yields) - float(a_yields and not b_yields)
+                run.append(prio)
             runs[ia, ib] = out
     # Routes that share no lanelet but whose driving lines converge (overlapping lanelets of an
     # intersection, e.g. a turn ending alongside a straight lane): the converged stretch counts
@@ -454,9 +467,16 @@ def _conflict_tables(
                     out |= (sa >= a0 - merge_zone) & (sa <= a0) & (sb >= b0 - merge_zone) & (sb <= b0)
         return out
 
+    # Only pairs with a conflicting lanelet pair can have a zone.
+    conflict_of: dict[int, set[int]] = {}
+    for x, y in conflicts:
+        conflict_of.setdefault(x, set()).add(y)
+    reach_set = [set().union(*(conflict_of.get(lid, set()) for lid in lanelets[ia])) for ia in range(nr)]
     zones: dict[tuple[int, int], list[list[float]]] = {}
     for ia in range(nr):
         for ib in range(ia + 1, nr):
+            if reach_set[ia].isdisjoint(lanelets[ib]):
+                continue
             reach = CONFLICT_DIST + 2.0 * CUT_MAX
             d, jb = trees[ib].query(routes[ia].xy, distance_upper_bound=reach)
             jb = np.minimum(jb, len(routes[ib].xy) - 1)
@@ -653,14 +673,23 @@ class TrafficSim:
                 conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
                 d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
             if f is c:
-                # Mutual leaders (two vehicles side by side at a merge, each projected just ahead of
-                # the other): only the one further behind follows (ties: the larger slot index).
+                # Mutual leaders (two vehicles side by side, each projected just ahead of the other
+                # through different runs): only the one behind in the map follows, judged by the
+                # offset between the two along the sum of their headings (antisymmetric; ties: the
+                # larger slot index follows).
                 key, rev = ii * n + jj, jj * n + ii
                 pos = np.minimum(np.searchsorted(key, rev), len(key) - 1)
-                mutual = (key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos])
-                x = np.where(mutual, d_all - np.where(mutual, d_all[pos], 0.0), 0.0)
-                drop = mutual & ((x < 0) | ((x == 0) & (ii < jj)))
-                d_all[drop], d_hard[drop] = np.inf, np.inf
+                mutual = np.flatnonzero((key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos]))
+                if len(mutual):
+                    mi, mj = ii[mutual], jj[mutual]
+                    pi, wi = t.index(f.r[mi], f.s[mi])
+                    pj, wj_ = t.index(c.r[mj], c.s[mj])
+                    dx = t.lerp(t.x, pj, wj_) - t.lerp(t.x, pi, wi)
+                    dy = t.lerp(t.y, pj, wj_) - t.lerp(t.y, pi, wi)
+                    hi_, hj_ = t.lerp(t.heading, pi, wi), t.lerp(t.heading, pj, wj_)
+                    ahead_map = dx * (np.cos(hi_) + np.cos(hj_)) + dy * (np.sin(hi_) + np.sin(hj_))
+                    drop = mutual[(ahead_map < 0) | ((ahead_map == 0) & (mi < mj))]
+                    d_all[drop], d_hard[drop] = np.inf, np.inf
             best = np.full(n, np.inf)
             np.minimum.at(best, ii, d_all)
             np.minimum.at(hard, ii, d_hard)
