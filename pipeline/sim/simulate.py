@@ -130,7 +130,6 @@ APPROACH_DIST = 40.0  #: a vehicle's arrival time at its next conflict cluster i
 QUEUE_GAP = 2.0  #: a vehicle this close (m, bumper gap beyond s0) behind a slow leader is queued
 BOX_LEADER_SPEED = 5.0  #: a leader slower than this (m/s) beyond a conflict cluster blocks its entry
 SPAWN_REACH = 6.5  #: a newcomer waits while a car of another route is this close (m) to its start point
-IN_CLUSTER_SPEED = 1.0  #: inside a conflict cluster only vehicles slower than this (m/s) yield
 SHARED_TOL = 3.0  #: samples of two routes this close (m) to the same place of a shared run are not in conflict
 COMMIT_DECEL = 5.0  #: a vehicle that would need more than this to stop before a zone goes on (m/s^2)
 
@@ -260,17 +259,12 @@ class _Tables:
             self.stops[i, : len(r.stop_s)] = r.stop_s
         pair = _pair_tables(routes, yields)
         self.spawn_lo, self.spawn_hi = _spawn_tables(routes)
-        zone, self.cluster_start, self.cluster_end = _conflict_tables(routes, pair, yields, conflicts, ring, cfg.merge_zone)
+        zone, self.cluster_start, self.cluster_end, self.cluster_ring = _conflict_tables(
+            routes, pair, yields, conflicts, ring, cfg.merge_zone
+        )
         # Per zone z: [R, R] arrays (see _conflict_tables), and the route pairs with any zone.
         self.zone = [{name: np.ascontiguousarray(arr[:, :, z]) for name, arr in zone.items()} for z in range(zone["a0"].shape[2])]
         self.has_zone = np.isfinite(zone["a0"]).any(axis=2)
-        #: [R, C] the cluster begins on a roundabout ring (circulating traffic: no box rule)
-        self.cluster_ring = np.zeros(self.cluster_start.shape, dtype=bool)
-        for i, r in enumerate(routes):
-            lanelet_at = _lanelet_per_sample(r)
-            for k, a in enumerate(self.cluster_start[i]):
-                if np.isfinite(a):
-                    self.cluster_ring[i, k] = int(lanelet_at[min(int(round(a / DS)), len(lanelet_at) - 1)]) in ring
         #: [R, R] first cluster entry (m) on route b (column) of its zones with route a (row)
         self.zone_first_b = zone["eb"].min(axis=2)
         # Per run k: [K] lists of [R, R] arrays (contiguous, for cheap gathers).
@@ -519,9 +513,11 @@ def _conflict_tables(
         clusters.append(mine)
     nc = max([len(c) for c in clusters] + [1])
     cluster_start, cluster_end = np.full((nr, nc), np.inf), np.full((nr, nc), np.inf)
+    cluster_ring = np.zeros((nr, nc), dtype=bool)  # the cluster begins on a roundabout ring (no box rule)
     for ia, mine in enumerate(clusters):
         for c, (a0, a1) in enumerate(mine):
             cluster_start[ia, c], cluster_end[ia, c] = a0, a1
+            cluster_ring[ia, c] = int(sample_ll[ia][min(int(round(a0 / DS)), len(sample_ll[ia]) - 1)]) in ring
     k = max([len(v) for v in zones.values()] + [1])
     tab = {name: np.full((nr, nr, k), np.inf) for name in ("a0", "a1", "b0", "b1", "ea", "eb")}
     tab["prio"] = np.zeros((nr, nr, k))
@@ -529,19 +525,19 @@ def _conflict_tables(
         for z, (a0, a1, b0, b1, prio) in enumerate(lst):
             tab["a0"][ia, ib, z], tab["a1"][ia, ib, z], tab["b0"][ia, ib, z], tab["b1"][ia, ib, z] = a0, a1, b0, b1
             tab["ea"][ia, ib, z], tab["eb"][ia, ib, z], tab["prio"][ia, ib, z] = entry[ia, a0], entry[ib, b0], prio
-    return tab, cluster_start, cluster_end
+    return tab, cluster_start, cluster_end, cluster_ring
 
 
 class _Group:
     """A set of vehicles (or would-be vehicles) for the pairwise interaction: world index (sorted
     ascending for candidate sets), position s (m), route, length (m), speed (m/s), yielding-wait flag."""
 
-    __slots__ = ("w", "s", "r", "L", "v", "wait", "zone_wait", "zone_stop")
+    __slots__ = ("w", "s", "r", "L", "v", "wait", "zone_stop")
 
-    def __init__(self, w, s, r, L, v, wait=None, zone_wait=None, zone_stop=None) -> None:
+    def __init__(self, w, s, r, L, v, wait=None, zone_stop=None) -> None:
         self.w, self.s, self.r, self.L, self.v = w, s, r, L, v
         self.wait = np.zeros(len(s), dtype=bool) if wait is None else wait
-        self.zone_wait = np.zeros(len(s), dtype=bool) if zone_wait is None else zone_wait
+        #: where on its route (m) a vehicle waiting before a conflict cluster stops (+inf: not waiting)
         self.zone_stop = np.full(len(s), np.inf) if zone_stop is None else zone_stop
 
 
@@ -594,8 +590,8 @@ class TrafficSim:
         c = self.n_worlds * self.cap
         self.active = np.zeros(c, dtype=bool)
         self.waiting = np.zeros(c, dtype=bool)  # yielding (waiting for a priority vehicle) in the last step
-        self.zone_waiting = np.zeros(c, dtype=bool)  # waiting before a conflict cluster in the last step
-        self.zone_stop = np.full(c, np.inf)  # where on its route (m) that wait ends (the cluster's entry)
+        # Waiting before a conflict cluster in the last step: where on its route (m) it stops, else +inf.
+        self.zone_stop = np.full(c, np.inf)
         self.vid = np.zeros(c, dtype=np.int64)
         self.route = np.zeros(c, dtype=np.int64)
         self.s = np.zeros(c)
@@ -617,7 +613,7 @@ class TrafficSim:
 
     def _active_group(self) -> tuple[np.ndarray, _Group]:
         idx = np.flatnonzero(self.active)
-        return idx, _Group(idx // self.cap, self.s[idx], self.route[idx], self.length[idx], self.v[idx], self.waiting[idx], self.zone_waiting[idx], self.zone_stop[idx])
+        return idx, _Group(idx // self.cap, self.s[idx], self.route[idx], self.length[idx], self.v[idx], self.waiting[idx], self.zone_stop[idx])
 
     # ---------------------------------------------------------------- interaction
     def _interact(self, f: _Group, c: _Group) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -642,7 +638,7 @@ class TrafficSim:
             yld = t.yields_any[ra, rb] & (sj - hj < t.b0_max[ra, rb] + 1.0) & (b0_min - sj < cfg.lookahead)
             keep = np.flatnonzero(lead | yld)
             ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
-            vj, vi, hi, wj, zj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj], c.zone_wait[jj]
+            vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
             d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
             zfb = t.zone_first_b[ra, rb]
             c_stop = c.zone_stop[jj]
@@ -655,7 +651,7 @@ class TrafficSim:
                 # follower's route by its distance to the run while both are within merge_zone of
                 # it. A priority follower ignores a yielding vehicle only while that one waits.
                 near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
-                near &= ~(zj & (c_stop <= b0)) & (si >= a0 - cfg.merge_zone)
+                near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
                 # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
                 # one not yet at that zone's cluster is not a virtual leader.
                 near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
@@ -732,9 +728,10 @@ class TrafficSim:
 
         The rule is a grant, recomputed every step:
 
-        * a vehicle **holds** a zone while its body overlaps it (``CONFLICT_MARGIN`` m either
-          side) or while it can no longer stop before the zone's cluster braking at
-          :data:`COMMIT_DECEL`; holders never wait (they clear the zone);
+        * a vehicle **holds** every zone of a cluster from the cluster's stop point (its front
+          ``CONFLICT_MARGIN`` m before the entry) until its rear clears the zone (plus
+          ``CONFLICT_MARGIN``), and from the moment it can no longer stop before the cluster
+          braking at :data:`COMMIT_DECEL`; holders never wait (they clear the zone);
         * a **claimant** (stop point within ``APPROACH_DIST``, not holding) may enter its next
           cluster only if (1) no other vehicle holds one of the cluster's zones, (2) its exit has
           room (its leader is faster than :data:`BOX_LEADER_SPEED` or leaves room for the car
@@ -755,17 +752,16 @@ class TrafficSim:
         wait = np.full(n, np.inf)
         if not n or not t.zone:
             return wait
-        rows = np.arange(n)
         c = self.arrive_c[idx]
         has = c >= 0
         front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
         entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
-        exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], np.inf)
+        exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], 0.0)
         to_stop = entry - CONFLICT_MARGIN - front
         committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
         claimant = has & ~committed & (to_stop < APPROACH_DIST)
         queued = (gap < self.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
-        room = np.where(has, gap - (np.where(has, exit_, 0.0) + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
+        room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
         ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
         box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
         ii, jj = _same_world_pairs(g.w, g.w, self.n_worlds)
@@ -852,7 +848,6 @@ class TrafficSim:
             self.s[idx] = s + ds
             self.v[idx] = v_new
             self.waiting[idx] = waiting
-            self.zone_waiting[idx] = yielding
             self.zone_stop[idx] = np.where(yielding, s + 0.5 * L + zone_wait, np.inf)
             self.active[idx] = self.s[idx] < t.length[r]
             self.n_clamped = int(clamp.sum())
@@ -911,7 +906,7 @@ class TrafficSim:
         slot, m = slot[ok], int(ok.sum())
         self.pending_route[wd[ok], ed[ok]] = -1
         self.next_arrival[wd[ok], ed[ok]] = self.time + rng.exponential(1.0 / cfg.arrival_rate, m)
-        self.active[slot], self.waiting[slot], self.zone_waiting[slot], self.zone_stop[slot] = True, waiting[ok], False, np.inf
+        self.active[slot], self.waiting[slot], self.zone_stop[slot] = True, waiting[ok], np.inf
         self.vid[slot] = self.n_spawned + np.arange(m)
         self.n_spawned += m
         self.route[slot], self.s[slot], self.v[slot] = route[ok], 0.0, v[ok]

@@ -61,11 +61,9 @@ def main(
         check_keys(counts.get(key, {}), shorts, f"simulate.profiles.{profile}.{key}", source)
     console = Console()
     scenarios = [scenario] if scenario else list(SCENARIOS)
-    for sc in scenarios:
-        task_by_scenario(sc)
+    configs = {sc: SimConfig.from_params(section, source, task_by_scenario(sc).short) for sc in scenarios}
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written
     claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")])
-    configs = {sc: SimConfig.from_params(section, source, task_by_scenario(sc).short) for sc in scenarios}
     for sc in scenarios:
         short = task_by_scenario(sc).short
         cfg = configs[sc]
