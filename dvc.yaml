@@ -12,6 +12,7 @@ stages:
         - pipeline/data/maps.py
         - pipeline/data/interaction.py
         - pipeline/stages/simulate.py
+        - pipeline/runenv.py
         - ${data.maps_dir}/${item}.osm
       params:
         - data.maps_dir
@@ -50,6 +51,7 @@ stages:
         - pipeline/data/frames.py
         - pipeline/data/maps.py
         - pipeline/stages/preprocess.py
+        - pipeline/runenv.py
         - ${data.raw_root}/train/${item}_train.csv
         - ${data.raw_root}/val/${item}_val.csv
         - ${data.maps_dir}/${item}.osm
@@ -69,6 +71,7 @@ stages:
       - pipeline/train/metrics.py
       - pipeline/data/loader.py
       - pipeline/stages/reference.py
+      - pipeline/runenv.py
       - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
       - ${data.samples_dir}/val/DR_USA_Roundabout_FT.parquet
       - ${data.samples_dir}/val/DR_CHN_Roundabout_LN.parquet
@@ -106,6 +109,7 @@ stages:
       - pipeline/train/learners
       - pipeline/data/loader.py
       - pipeline/stages/train.py
+      - pipeline/runenv.py
       - ${data.samples_dir}/train/DR_USA_Intersection_MA.parquet
       - ${data.samples_dir}/train/DR_USA_Roundabout_FT.parquet
       - ${data.samples_dir}/train/DR_CHN_Roundabout_LN.parquet

@@ -1,19 +1,41 @@
-"""Per-sample gradients of a whole model with ``torch.func``, and flat-gradient helpers.
+"""Per-sample gradients of a whole model, and flat-gradient helpers.
 
 A flat gradient is one row of length P = the total number of elements of the model's
 parameters that require grad, concatenated in ``model.named_parameters()`` order, each
-parameter flattened row-major. :func:`per_sample_grads` returns one such row per sample,
-computed by ``vmap`` over ``grad`` of ``functional_call`` (no Python loop over samples).
+parameter flattened row-major.
+
+Two ways to the same rows:
+
+* :func:`sample_grads` / :func:`per_sample_grads` (the fast path): **one** ordinary batched
+  forward, then one backward to the outputs of the layers that hold parameters (autograd
+  computes no weight gradient at all), then each layer's per-sample weight gradient from its
+  input and its output gradient by one contraction or weight-gradient kernel (the layer rules
+  below, as Opacus's ``GradSampleModule`` does). Because sample i's parameter gradient only depends on row i of
+  each layer's input and output gradient, any per-row loss vector works, and a weighted sum of
+  the rows is the batched gradient: one pass yields scores and training gradient alike.
+  Requires that rows do not interact in the forward (GroupNorm, not BatchNorm) and that every
+  module holding a trainable parameter has a rule: ``nn.Linear``, ``nn.Conv2d`` (groups 1,
+  zero padding), ``nn.ConvTranspose2d`` (kernel = stride), ``nn.GroupNorm``, or a module of the
+  model's own with a ``per_sample_grads(inputs, grad_output)`` method. Anything else is a
+  :class:`UnsupportedLayerError` naming the module.
+* :func:`per_sample_grads_reference` (the slow reference): ``vmap`` over ``grad`` of
+  ``functional_call``, each sample a batch of one. Tests check that both agree in float64.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from h2c.interface import Batch, LossFn
+
+#: (module, its positional inputs, the gradient of the summed loss w.r.t. its output) ->
+#: {name of one of the module's own parameters: per-sample gradient [N, *shape]}.
+LayerRule = Callable[[nn.Module, tuple, Tensor], dict[str, Tensor]]
 
 
 class PerSampleGrads(NamedTuple):
@@ -22,13 +44,209 @@ class PerSampleGrads(NamedTuple):
     logits: Tensor  #: [N, ...] model outputs (detached), from the same forward pass
 
 
+class UnsupportedLayerError(TypeError):
+    """A module holds a trainable parameter but has no per-sample gradient rule."""
+
+
 def trainable(model: nn.Module) -> dict[str, Tensor]:
     """The parameters that require grad, in ``named_parameters`` order."""
     return {name: p for name, p in model.named_parameters() if p.requires_grad}
 
 
+# -- layer rules: per-sample weight gradients from (input, output gradient) ------------------------
+def _linear(module: nn.Linear, inputs: tuple, g: Tensor) -> dict[str, Tensor]:
+    x = inputs[0]
+    n = x.shape[0]
+    x3, g3 = x.reshape(n, -1, x.shape[-1]), g.reshape(n, -1, g.shape[-1])  # extra dims (agents) are summed
+    out = {"weight": torch.bmm(g3.transpose(1, 2), x3)}
+    if module.bias is not None:
+        out["bias"] = g3.sum(1)
+    return out
+
+
+def conv2d_weight_grads(module: nn.Conv2d, x: Tensor, g: Tensor) -> dict[str, Tensor]:
+    """Per-sample gradients of a Conv2d's weight (and bias) from its input ``x`` [N, C_in, H, W] and
+    output gradient ``g`` [N, C_out, H', W']: the weight-gradient kernel of one grouped convolution
+    with the samples as groups (input channels zero-padded to a multiple of 8, where the CPU kernels
+    are fastest); a 1 x 1 conv is one batched matrix product."""
+    if module.groups != 1 or module.padding_mode != "zeros" or isinstance(module.padding, str):
+        raise UnsupportedLayerError(f"Conv2d with groups={module.groups}, padding={module.padding!r}, "
+                                    f"padding_mode={module.padding_mode!r}: no per-sample rule (groups 1, zero padding)")
+    n, c_in = x.shape[:2]
+    c_out = g.shape[1]
+    out = {}
+    if module.kernel_size == (1, 1) and module.stride == (1, 1) and module.padding == (0, 0):
+        out["weight"] = torch.bmm(g.reshape(n, c_out, -1), x.reshape(n, c_in, -1).transpose(1, 2)).view(n, *module.weight.shape)
+    else:
+        pad = -c_in % 8
+        xp = F.pad(x, (0, 0, 0, 0, 0, pad)) if pad else x
+        weight = module.weight.new_empty(1).expand(n * c_out, c_in + pad, *module.kernel_size)  # shape only
+        _, w, _ = torch.ops.aten.convolution_backward(
+            g.reshape(1, n * c_out, *g.shape[2:]), xp.reshape(1, n * (c_in + pad), *x.shape[2:]), weight, None,
+            module.stride, module.padding, module.dilation, False, (0, 0), n, (False, True, False),
+        )
+        out["weight"] = w.view(n, c_out, c_in + pad, *module.kernel_size)[:, :, :c_in]
+    if module.bias is not None:
+        out["bias"] = g.reshape(n, c_out, -1).sum(2)
+    return out
+
+
+def _conv2d(module: nn.Conv2d, inputs: tuple, g: Tensor) -> dict[str, Tensor]:
+    return conv2d_weight_grads(module, inputs[0], g)
+
+
+def _conv_transpose2d(module: nn.ConvTranspose2d, inputs: tuple, g: Tensor) -> dict[str, Tensor]:
+    kh, kw = module.kernel_size
+    if (module.stride != (kh, kw) or module.padding != (0, 0) or module.output_padding != (0, 0)
+            or module.dilation != (1, 1) or module.groups != 1):
+        raise UnsupportedLayerError("ConvTranspose2d: per-sample rule only for kernel = stride, no padding, groups 1")
+    x = inputs[0]
+    n, _, h, w = x.shape
+    g6 = g[:, :, : h * kh, : w * kw].reshape(n, g.shape[1], h, kh, w, kw)
+    out = {"weight": torch.einsum("nihw,nohawb->nioab", x, g6)}
+    if module.bias is not None:
+        out["bias"] = g.sum((2, 3))
+    return out
+
+
+def _group_norm(module: nn.GroupNorm, inputs: tuple, g: Tensor) -> dict[str, Tensor]:
+    x = inputs[0]
+    dims = tuple(range(2, x.dim()))
+    out = {}
+    if module.weight is not None:
+        out["weight"] = (F.group_norm(x, module.num_groups, eps=module.eps) * g).sum(dims)
+    if module.bias is not None:
+        out["bias"] = g.sum(dims)
+    return out
+
+
+RULES: dict[type, LayerRule] = {
+    nn.Linear: _linear,
+    nn.Conv2d: _conv2d,
+    nn.ConvTranspose2d: _conv_transpose2d,
+    nn.GroupNorm: _group_norm,
+}
+
+
+def _rule(module: nn.Module) -> LayerRule | None:
+    own = getattr(module, "per_sample_grads", None)
+    if callable(own):  # a module of the model's own (the predictor's coordinate conv and 1 x 1 head)
+        return lambda m, inputs, g: own(inputs, g)
+    for cls in type(module).__mro__:
+        if cls in RULES:
+            return RULES[cls]
+    return None
+
+
+# -- the fast path ---------------------------------------------------------------------------------
+class WeightedGrads(NamedTuple):
+    grads: Tensor  #: [K, P] per-sample gradients of the first K row losses (unweighted)
+    total: Tensor  #: [P] sum over all N rows of weight_i x gradient of row loss i
+    losses: Tensor  #: [N] row losses (unweighted, detached)
+    logits: Tensor  #: [N, ...] model outputs (detached), from the same forward pass
+
+
+def _layers(model: nn.Module, params: dict[str, Tensor]) -> dict[int, tuple[str, LayerRule]]:
+    """id(module) -> (its name prefix, its rule), for every module holding a trainable parameter."""
+    wanted = {id(p) for p in params.values()}
+    layers: dict[int, tuple[str, LayerRule]] = {}
+    for prefix, module in model.named_modules():
+        own = [name for name, p in module.named_parameters(recurse=False) if id(p) in wanted]
+        if not own:
+            continue
+        rule = _rule(module)
+        if rule is None:
+            raise UnsupportedLayerError(
+                f"per-sample gradients: module {prefix or '(root)'} ({type(module).__name__}) holds the trainable "
+                f"parameter(s) {', '.join(own)} but has no rule; known: "
+                f"{', '.join(t.__name__ for t in RULES)} or a per_sample_grads(inputs, grad_output) method"
+            )
+        layers[id(module)] = (f"{prefix}." if prefix else "", rule)
+    return layers
+
+
+def _rows(args: tuple, n: int, k: int) -> tuple:
+    """The first ``k`` rows of every batched tensor argument (leading dimension ``n``); others as they are."""
+    return tuple(a[:k] if isinstance(a, Tensor) and a.dim() and a.shape[0] == n else a for a in args)
+
+
+def sample_grads(
+    model: nn.Module,
+    batch: Batch,
+    row_loss: Callable[[Tensor], Tensor],
+    weights: Tensor | None = None,
+    per_sample: int | None = None,
+) -> WeightedGrads:
+    """Per-sample gradients of the first ``per_sample`` (default: all) row losses and the weighted
+    total gradient of all rows, at the current parameters, from one forward and one backward.
+
+    ``row_loss`` maps the logits [N, ...] to a loss per row [N] in which row i depends on row i of
+    the logits only (the task loss, the distillation error). ``weights`` [N] (default: none, and
+    ``total`` is zeros) weight the rows in ``total``. The backward runs on the weighted sum, so that
+    autograd's own kernels give ``total``; the per-sample rows come from the layer rules and are
+    divided by their weight again (a row of weight 0 is back-propagated with weight 1 and taken out
+    of ``total``). Builds no ``.grad``.
+    """
+    params = trainable(model)
+    layers = _layers(model, params)
+    records: list[tuple[nn.Module, tuple, Tensor]] = []
+
+    def capture(module: nn.Module, args: tuple, output: Tensor) -> None:
+        records.append((module, args, output))
+
+    handles = [m.register_forward_hook(capture) for m in model.modules() if id(m) in layers]
+    try:
+        logits = model(batch)
+    finally:
+        for handle in handles:
+            handle.remove()
+    losses = row_loss(logits)
+    n = losses.shape[0]
+    k = n if per_sample is None else per_sample
+    want_total = weights is not None
+    native_total = want_total and k < n  # else total = weights @ rows, no weight-gradient kernels at all
+    w = weights.to(losses.dtype) if want_total else torch.zeros(n, dtype=losses.dtype, device=losses.device)
+    scale = w.clone()
+    scale[:k] = torch.where(w[:k] == 0, torch.ones_like(w[:k]), w[:k])  # the backward weights
+    outputs = [out for _, _, out in records]
+    inputs = outputs + (list(params.values()) if native_total else [])
+    grads = torch.autograd.grad((losses * scale).sum(), inputs, allow_unused=True) if inputs else ()
+    per: dict[str, Tensor] = {}
+    with torch.no_grad():
+        for (module, args, out), g in zip(records, grads[: len(outputs)]):
+            prefix, rule = layers[id(module)]
+            g = (g if g is not None else torch.zeros_like(out))[:k]
+            for name, value in rule(module, _rows(args, n, k), g).items():
+                key = prefix + name
+                per[key] = per[key] + value if key in per else value
+        flat = torch.cat(
+            [(per[name] if name in per else p.new_zeros(k, *p.shape)).reshape(k, -1) for name, p in params.items()],
+            dim=1,
+        )
+        if bool((scale[:k] != 1).any()):
+            flat.mul_((1.0 / scale[:k, None]).to(flat.dtype))
+        if not want_total:
+            total = flat.new_zeros(flat.shape[1])
+        elif not native_total:
+            total = w.to(flat.dtype) @ flat
+        else:
+            total = torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                               for g, p in zip(grads[len(outputs):], params.values())])
+            zero = (w[:k] == 0).to(flat.dtype)
+            if bool(zero.any()):
+                total = total - zero @ flat
+    return WeightedGrads(flat, total, losses.detach(), logits.detach())
+
+
 def per_sample_grads(model: nn.Module, loss_fn: LossFn, batch: Batch) -> PerSampleGrads:
-    """Gradient of ``loss_fn(model(x_i), x_i)`` w.r.t. every trainable parameter, for each sample i.
+    """Gradient of ``loss_fn(model(x_i), x_i)`` w.r.t. every trainable parameter, for each sample i
+    (:func:`sample_grads` with the task loss)."""
+    g = sample_grads(model, batch, lambda logits: loss_fn(logits, batch))
+    return PerSampleGrads(g.grads, g.losses, g.logits)
+
+
+def per_sample_grads_reference(model: nn.Module, loss_fn: LossFn, batch: Batch) -> PerSampleGrads:
+    """The same rows as :func:`per_sample_grads` by ``vmap`` over ``grad`` (the slow reference).
 
     Each sample is fed to the model as a batch of one (leading dimension 1), so the model and
     ``loss_fn`` see the same shapes as in ordinary batched use. Parameters and buffers are

@@ -14,14 +14,16 @@ the B comparison samples; B = min(compare, |M_sp|)), one loss l for both as in t
 Algorithm 1 (and GSS); all gradients are taken at the parameters before the update. With
 nothing to compare against (an empty M_sp) a sample's score is Algorithm 1's 0.1.
 
-Fused path (default): per-sample task-loss gradients are computed once, with ``vmap``, for
-the samples that are scored, the concatenation [S ; R_sp]; the scores come from its rows and
-their weighted sum is the task-loss part of the training gradient. The rest of L needs no
-per-sample gradients: one ordinary forward and backward over [R_cp ; replayed R_sp] adds
-the completion term (task loss + distillation) and the separation replay's distillation
-term. The plain path (``fused=False``, and the completion-only ablation, which scores
-nothing) does an ordinary backward of L plus, when there is a separation buffer, separate
-per-sample gradients for the scores; both paths give the same result up to float rounding.
+Fused path (default): one forward and one backward over [S ; R_sp ; R_cp ; R_sp(replayed)]
+(:func:`h2c.grads.sample_grads`), with a loss per row: the task loss on S and on the R_sp draw
+(their per-sample gradients give the scores), the weighted completion replay
+(beta / |R_cp|: task loss + distillation) on R_cp, and the weighted distillation term
+(alpha / |R_sp replayed|) on a second copy of the replayed R_sp rows (their task-loss
+gradients must stay apart for the scores). The training gradient is the weighted sum of the
+rows. The plain path (``fused=False``, and the completion-only ablation, which scores nothing)
+does an ordinary backward of L plus, when there is a separation buffer, the slow reference
+per-sample gradients (``vmap``) for the scores; both paths give the same result up to float
+rounding (tested in float64).
 
 Departures of the public reference code, where this follows the paper: the separation
 score compares against B = ``compare`` memory samples (the code: one); memory labels are
@@ -35,7 +37,7 @@ import torch
 from torch import Tensor, nn
 
 from h2c.buffers import MemoryBuffer, ReservoirBuffer, SeparationBuffer, separation_scores
-from h2c.grads import per_sample_grads, write_grad
+from h2c.grads import per_sample_grads_reference, sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
 from h2c.loss import LOGITS_INIT, distillation_error, replay_loss
 
@@ -99,35 +101,33 @@ class H2C(Learner):
     def _fused_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
     ) -> tuple[float, Tensor, Tensor]:
-        n, n_sp = batch_size(batch), (batch_size(sp) if sp else 0)
-        self.optimizer.zero_grad(set_to_none=True)
-        ordinary_loss = self._ordinary_terms(select(sp, slice(0, n_sp_train)) if n_sp_train else {}, cp)
-        scored = concat(batch, sp, keys=list(batch)) if n_sp else batch
-        g = per_sample_grads(self.model, self.loss_fn, scored)
-        w = torch.zeros(n + n_sp, dtype=g.grads.dtype, device=g.grads.device)
+        n, n_sp, n_cp = batch_size(batch), (batch_size(sp) if sp else 0), (batch_size(cp) if cp else 0)
+        keys = list(batch)
+        sp_train = select(sp, slice(0, n_sp_train)) if n_sp_train else {}
+        parts = [b for b in (batch, sp, cp, sp_train) if b]
+        rows = concat(*parts, keys=keys) if len(parts) > 1 else batch
+        head, cp_end = n + n_sp, n + n_sp + n_cp
+
+        def row_loss(logits: Tensor) -> Tensor:
+            losses = [self.loss_fn(logits[:head], select(rows, slice(0, head)))]  # the task loss
+            if n_cp:
+                losses.append(self.replay_loss(logits[head:cp_end], cp))
+            if n_sp_train:
+                losses.append(distillation_error(logits[cp_end:], sp_train[LOGITS_INIT]))
+            return torch.cat(losses)
+
+        w = torch.zeros(cp_end + n_sp_train, device=self.device)
         w[:n] = 1.0 / n
-        if n_sp_train:
-            w[n : n + n_sp_train] = self.alpha / n_sp_train  # the rest of the draw is compare-only: weight 0
-        write_grad(self.model, w @ g.grads, accumulate=True)
+        if n_sp_train:  # the rest of the draw is compare-only: weight 0
+            w[n : n + n_sp_train] = w[cp_end:] = self.alpha / n_sp_train
+        if n_cp:
+            w[head:cp_end] = self.beta / n_cp
+        g = sample_grads(self.model, rows, row_loss, weights=w, per_sample=n + n_compare)
+        self.optimizer.zero_grad(set_to_none=True)
+        write_grad(self.model, g.total)
         self.optimizer.step()
         q = separation_scores(g.grads[:n], g.grads[n : n + n_compare])
-        return float(w @ g.losses) + ordinary_loss, g.logits[:n], q
-
-    def _ordinary_terms(self, sp_train: Batch, cp: Batch) -> float:
-        """Backward of ``beta * mean_cp L_replay + alpha * mean_sp distillation`` (one forward over both
-        draws); its gradient lands in ``.grad`` first. Returns its value (0 when both draws are empty)."""
-        n_sp, n_cp = (batch_size(sp_train) if sp_train else 0), (batch_size(cp) if cp else 0)
-        if n_sp + n_cp == 0:
-            return 0.0
-        both = concat(*[b for b in (cp, sp_train) if b])
-        logits = self.model(both)
-        term = logits.new_zeros(())
-        if n_cp:
-            term = term + self.beta * self.replay_loss(logits[:n_cp], cp).mean()
-        if n_sp:
-            term = term + self.alpha * distillation_error(logits[n_cp:], sp_train[LOGITS_INIT]).mean()
-        term.backward()
-        return float(term.detach())
+        return float(w.to(g.losses.dtype) @ g.losses), g.logits[:n], q
 
     def _plain_step(
         self, batch: Batch, sp: Batch, n_sp_train: int, n_compare: int, cp: Batch
@@ -141,9 +141,9 @@ class H2C(Learner):
             loss = loss + self.beta * self.replay_loss(self.model(cp), cp).mean()
         q = torch.ones(batch_size(batch))  # unused: no separation buffer to offer it to
         if self.separation is not None:
-            new_grads = per_sample_grads(self.model, self.loss_fn, batch).grads
+            new_grads = per_sample_grads_reference(self.model, self.loss_fn, batch).grads
             memory_grads = (
-                per_sample_grads(self.model, self.loss_fn, select(sp, slice(0, n_compare))).grads
+                per_sample_grads_reference(self.model, self.loss_fn, select(sp, slice(0, n_compare))).grads
                 if n_compare
                 else new_grads[:0]
             )

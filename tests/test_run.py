@@ -96,7 +96,7 @@ def test_snapshot_files_are_byte_identical_for_the_same_seed(tmp_path: Path) -> 
 
 def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     summary = make_run(tmp_path).execute()
-    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "buffer.json", "run.json", "checkpoint.pt"}
+    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "buffer.json", "run.json", "timing.json", "checkpoint.pt"}
     metrics = read(tmp_path, "metrics.json")
     assert metrics == json.loads(json.dumps(summary))
     assert metrics["tasks"] == ["MA", "FT"] and metrics["rows_done"] == [0, 1]
@@ -107,13 +107,17 @@ def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     buffer = read(tmp_path, "buffer.json")["after_each_task"]
     assert buffer[0] == {"after": "MA", "slots": {"MA": 6, "FT": 0}}
     assert sum(buffer[1]["slots"].values()) == 6
+    timing = read(tmp_path, "timing.json")
+    assert [w["unit"] for w in timing["wall_time_s"]] == ["T1 MA", "T2 FT"]
+    assert all(w["train_s"] > 0 and w["eval_s"] > 0 for w in timing["wall_time_s"])
+    assert {"git_commit", "cpu", "machine"} <= set(timing)
     run = read(tmp_path, "run.json")
-    assert [w["unit"] for w in run["wall_time_s"]] == ["T1 MA", "T2 FT"]
-    assert all(w["train_s"] > 0 and w["eval_s"] > 0 for w in run["wall_time_s"])
     env = run["environment"]
     assert env["torch"] == torch.__version__.split("+")[0] or env["torch"].startswith(torch.__version__.split("+")[0])
-    assert {"python", "numpy", "polars", "lanelet2", "device", "git_commit"} <= set(env)
-    assert "hostname" not in json.dumps(run).lower()
+    assert {"python", "numpy", "polars", "lanelet2", "device", "torch_cpu_capability", "pinned"} <= set(env)
+    assert "OMP_NUM_THREADS" in env["pinned"]
+    # nothing that varies between identical runs: DVC hashes run.json
+    assert "wall_time_s" not in run and "git_commit" not in json.dumps(run) and "hostname" not in json.dumps(run).lower()
 
 
 def test_same_seed_gives_identical_metrics(tmp_path: Path) -> None:

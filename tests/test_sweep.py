@@ -264,8 +264,8 @@ def test_the_live_view_counts_runs_tasks_and_an_eta(tmp_path: Path) -> None:
                        f"runs/der/bs8/seed{i}", ()) for i in range(4)]
     for i, s in enumerate(specs):
         (tmp_path / s.run_dir).mkdir(parents=True)
-    # seed 0: an earlier result (run.json: 8 units of 10 s); seed 1: running, after T3, this sweep's sweep.pid
-    (tmp_path / specs[0].run_dir / "run.json").write_text(json.dumps(
+    # seed 0: an earlier result (timing.json: 8 units of 10 s); seed 1: running, after T3, this sweep's sweep.pid
+    (tmp_path / specs[0].run_dir / "timing.json").write_text(json.dumps(
         {"wall_time_s": [{"unit": f"T{k}", "train_s": 8.0, "eval_s": 2.0} for k in range(1, 9)]}))
     (tmp_path / specs[1].run_dir / "metrics.json").write_text(json.dumps({"rows_done": [0, 1, 2]}))
     (tmp_path / specs[1].run_dir / "sweep.pid").write_text(json.dumps(

@@ -6,6 +6,10 @@ incomplete run is an error naming it and the ``dvc repro`` target that makes it.
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 from pathlib import Path
 
 import typer

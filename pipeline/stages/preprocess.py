@@ -11,6 +11,10 @@ skipped on purpose.
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 import contextlib
 import functools
 from pathlib import Path

@@ -8,6 +8,10 @@ counts, from the train files' Parquet metadata, give Table IV its buffer-to-data
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 from pathlib import Path
 
 import pyarrow as pa

@@ -9,6 +9,10 @@ of :class:`pipeline.sim.simulate.SimConfig`). Writes ``<out_dir>/train/<SCENARIO
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 import time
 from pathlib import Path
 from typing import Optional

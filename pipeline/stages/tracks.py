@@ -6,6 +6,10 @@ scenario's overlap share, yaw-rate-change p99 and lanelet coverage.
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 from pathlib import Path
 from typing import Optional
 

@@ -6,6 +6,10 @@ the same command on a killed run resumes from its last checkpoint.
 """
 from __future__ import annotations
 
+from pipeline.runenv import pin_stage
+
+pin_stage(__name__)  # before numpy and torch: the pinned environment of pipeline.runenv
+
 import shutil
 from pathlib import Path
 from typing import Any, Optional

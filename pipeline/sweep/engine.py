@@ -8,7 +8,9 @@ and the task kills its group when its worker closes or the scheduler cancels the
 a process group that ``sweep.pid`` still names (an orphan of an earlier attempt). A run without a
 checkpoint starts clean (its non-persistent outputs removed, as ``dvc repro`` does); a run with one
 resumes from it (the stage's ``--restart-stale`` starts over when the checkpoint is of another
-configuration). CPU runs see no GPU (``CUDA_VISIBLE_DEVICES=""``); on a worker that advertises a
+configuration). The command gets :func:`pipeline.runenv.stage_env` of the worker's environment:
+Dask's allocator setting (``MALLOC_TRIM_THRESHOLD_``) is dropped, threads and numeric code paths
+pinned. CPU runs see no GPU (``CUDA_VISIBLE_DEVICES=""``); on a worker that advertises a
 ``GPU`` resource, up to ``GPU × runs_per_gpu`` runs at a time each take a share of a GPU and see only it.
 
 Driver side, :class:`Driver`: submits every stale stage at once (``retries=0``: a run that fails for
@@ -35,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.params import load_params, number
+from pipeline.runenv import stage_env
 from pipeline.sweep.stale import StageSpec, SweepError, dvc
 
 LOG = "sweep.log"
@@ -169,7 +172,7 @@ def run_stage(spec: dict[str, Any], root: str, sweep_id: str, runs_per_gpu: int 
     key = _current_key(worker)
     n_gpus = _worker_gpus(worker) if use_gpu else 0
     slot = _GPU_SLOTS.acquire(n_gpus, runs_per_gpu) if n_gpus else None
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env = {**stage_env(os.environ), "PYTHONUNBUFFERED": "1"}  # not the worker's allocator settings
     env.pop("PYTHONPATH", None)
     if slot is None:
         env["CUDA_VISIBLE_DEVICES"] = ""
@@ -272,7 +275,7 @@ class Driver:
         self.worker_root = worker_root or str(root.resolve())
         self.sweep_id = uuid.uuid4().hex[:12]
         self.outcomes = {s.name: Outcome(s.name, log=str(Path(s.run_dir) / LOG)) for s in specs}
-        self.estimate = getattr(view, "estimate", None)  # StageSpec -> seconds (from run.json), or None
+        self.estimate = getattr(view, "estimate", None)  # StageSpec -> seconds (from timing.json), or None
 
     def run(self, poll_s: float = 1.0) -> dict[str, Outcome]:
         from distributed import wait

@@ -1,5 +1,5 @@
 """The sweep's live view in the driver: runs done / running / waiting / failed, each running run's task
-reached (its own ``metrics.json``), and an ETA from the per-run wall times of ``run.json``.
+reached (its own ``metrics.json``), and an ETA from the per-run wall times of ``timing.json``.
 
 On a terminal a :class:`rich.live.Live` table, refreshed each poll; otherwise one line per event
 (started, done, failed) and a status line at most every ``line_every_s`` seconds.
@@ -30,8 +30,8 @@ def _read(path: Path) -> dict[str, Any] | None:
 
 
 def run_wall_s(run_dir: Path) -> float | None:
-    """Total recorded wall time (train + eval, every unit) of a finished run, from its run.json."""
-    info = _read(run_dir / "run.json")
+    """Total recorded wall time (train + eval, every unit) of a finished run, from its timing.json."""
+    info = _read(run_dir / "timing.json")
     units = (info or {}).get("wall_time_s") or []
     if not units:
         return None
@@ -126,7 +126,7 @@ class SweepView:
         counts = {k: sum(o.state == k for o in outcomes.values()) for k in ("done", "failed")}
         waiting = len(outcomes) - counts["done"] - counts["failed"] - len(running)
         eta = self.eta_s(outcomes, running)
-        eta_text = f"ETA {_duration(eta)}" if eta is not None else "ETA unknown (no run.json yet)"
+        eta_text = f"ETA {_duration(eta)}" if eta is not None else "ETA unknown (no timing.json yet)"
         head = (f"sweep: {counts['done']} done, {len(running)} running, {waiting} waiting, {counts['failed']} failed "
                 f"of {len(outcomes)}; elapsed {_duration(time.time() - self.t0)}, {eta_text}")
         if not self.live_mode:

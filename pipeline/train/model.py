@@ -19,11 +19,13 @@ read out by 1 x 1 convolutions (which also see the coordinates) as four sub-pixe
 rearranged (pixel shuffle) into a grid twice as fine: exactly 174 x 92 at the default 1 m raster; other
 resolutions are bilinearly resized to 174 x 92.
 
-The module is ``torch.func``-compatible (per-sample gradients with
-``vmap(grad(functional_call(model, params, (batch_of_one,))))``): GroupNorm instead of BatchNorm, masks by
-multiplication, no in-place operations on inputs, no data-dependent Python control flow, no ``.item()``,
-and every grid is built on the input's device. :meth:`HeatmapPredictor.forward` expects a leading sample
-dimension: under ``vmap`` give it a batch of one (``v.unsqueeze(0)`` per key).
+Per-sample gradients: every parametrised module has a rule of ``h2c.grads`` (the fast path: one batched
+forward and backward; ``_CoordConv`` and ``_Pointwise`` bring their own), and the module is also
+``torch.func``-compatible for the reference path (``vmap(grad(functional_call(model, params, (batch_of_one,))))``):
+GroupNorm instead of BatchNorm (rows never interact), masks by multiplication, no in-place operations on
+inputs, no data-dependent Python control flow, no ``.item()``, and every grid is built on the input's
+device. :meth:`HeatmapPredictor.forward` expects a leading sample dimension: under ``vmap`` give it a batch
+of one (``v.unsqueeze(0)`` per key).
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from h2c.grads import conv2d_weight_grads
 from h2c.interface import Batch
 from pipeline.params import ParamsError
 
@@ -123,12 +126,48 @@ def _coord_channels(n: int, height: int, width: int, like: Tensor) -> Tensor:
     return grid.unsqueeze(0).expand(n, 2, height, width)
 
 
+class _CoordConv(nn.Conv2d):
+    """A conv over ``cat([x, coords])`` computed as two convs: ``coords`` (the coordinate channels, one
+    sample-independent grid ``[1, 2, H, W]``) is convolved once and broadcast over the batch, the same as
+    concatenating it to every sample and cheaper. The weight is the one ``[out, C + 2, k, k]`` parameter."""
+
+    def forward(self, x: Tensor, coords: Tensor) -> Tensor:  # type: ignore[override]
+        c_in = x.shape[1]
+        return self._conv_forward(x, self.weight[:, :c_in], None) + self._conv_forward(coords, self.weight[:, c_in:], self.bias)
+
+    def per_sample_grads(self, inputs: tuple, grad_output: Tensor) -> dict[str, Tensor]:
+        """``h2c.grads`` rule: the plain conv rule on the concatenated input."""
+        x, coords = inputs
+        full = torch.cat([x, coords.expand(x.shape[0], *coords.shape[1:])], dim=1)
+        return conv2d_weight_grads(self, full, grad_output)
+
+
+class _Pointwise(nn.Conv2d):
+    """A 1 x 1 conv as a channel contraction (much faster than 1 x 1 conv kernels on CPU); an optional
+    sample-independent ``extra`` input ``[1, C_extra, H, W]`` (the coordinates) takes the weight's last
+    columns and is contracted once, then broadcast."""
+
+    def forward(self, x: Tensor, extra: Tensor | None = None) -> Tensor:  # type: ignore[override]
+        w = self.weight[:, :, 0, 0]
+        c = x.shape[1]
+        bias = self.bias[:, None, None]
+        rest = bias if extra is None else torch.einsum("oc,nchw->nohw", w[:, c:], extra) + bias
+        return torch.einsum("oc,nchw->nohw", w[:, :c], x) + rest
+
+    def per_sample_grads(self, inputs: tuple, grad_output: Tensor) -> dict[str, Tensor]:
+        """``h2c.grads`` rule: weight [N, out, in, 1, 1] and bias [N, out] per sample."""
+        x, extra = inputs[0], (inputs[1] if len(inputs) > 1 else None)
+        full = x if extra is None else torch.cat([x, extra.expand(x.shape[0], *extra.shape[1:])], dim=1)
+        weight = torch.einsum("nohw,nchw->noc", grad_output, full)
+        return {"weight": weight[..., None, None], "bias": grad_output.sum((2, 3))}
+
+
 class _ConvBlock(nn.Sequential):
     """3 x 3 conv -> GroupNorm -> ReLU."""
 
-    def __init__(self, c_in: int, c_out: int, groups: int, stride: int = 1) -> None:
+    def __init__(self, c_in: int, c_out: int, groups: int, stride: int = 1, conv: type[nn.Conv2d] = nn.Conv2d) -> None:
         super().__init__(
-            nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+            conv(c_in, c_out, 3, stride=stride, padding=1, bias=False),
             nn.GroupNorm(groups, c_out),
             nn.ReLU(),
         )
@@ -196,7 +235,7 @@ class HeatmapPredictor(nn.Module):
         c, g, h = cfg.channels, cfg.groups, cfg.agent_hidden
         widths = [c * 2**i for i in range(cfg.depth + 1)]  # level 0 (raster res) .. depth (coarsest)
         self.agents = AgentEncoder(history, n_agent_features, h)
-        self.stem = _ConvBlock(in_channels + 2, c, g)
+        self.stem = _ConvBlock(in_channels + 2, c, g, conv=_CoordConv)
         self.down = nn.ModuleList(
             nn.Sequential(_ConvBlock(widths[i], widths[i + 1], g, stride=2), _ConvBlock(widths[i + 1], widths[i + 1], g))
             for i in range(cfg.depth)
@@ -206,7 +245,7 @@ class HeatmapPredictor(nn.Module):
         self.up_conv = nn.ModuleList(_ConvBlock(widths[i], widths[i], g) for i in range(cfg.depth))
         self.up_film = nn.ModuleList(_Film(h, widths[i]) for i in range(cfg.depth))
         # Sub-pixel read-out: 4 logits per raster cell, rearranged into the 2x finer grid.
-        self.head = nn.Sequential(nn.Conv2d(c + 2, c, 1), nn.ReLU(), nn.Conv2d(c, 4, 1), nn.PixelShuffle(2))
+        self.head = nn.Sequential(_Pointwise(c + 2, c, 1), nn.ReLU(), _Pointwise(c, 4, 1), nn.PixelShuffle(2))
         nn.init.constant_(self.head[-2].bias, -math.log((1 - _PRIOR_PROB) / _PRIOR_PROB))
 
     def forward(self, batch: Batch) -> Tensor:
@@ -217,12 +256,9 @@ class HeatmapPredictor(nn.Module):
         x = raster.to(ctx.dtype) / 255.0
         coords = _coord_channels(1, height, width, x)  # [1, 2, H, W], sample-independent
         # The coordinate channels enter linearly (stem conv, first head layer): their contribution is
-        # computed once from the unbatched grid and broadcast, the same as concatenating them to every
-        # sample (and cheaper, in particular under vmap where it stays unbatched).
+        # computed once from the unbatched grid and broadcast (_CoordConv, _Pointwise).
         stem_conv, stem_norm, stem_act = self.stem
-        w = stem_conv.weight
-        x = F.conv2d(x, w[:, :c_in], padding=1) + F.conv2d(coords, w[:, c_in:], padding=1)
-        x = stem_act(stem_norm(x))
+        x = stem_act(stem_norm(stem_conv(x, coords)))
         skips = [x]
         for down in self.down:
             x = down(x)
@@ -232,14 +268,8 @@ class HeatmapPredictor(nn.Module):
             skip = skips[i]
             x = self.up[i](x)[..., : skip.shape[-2], : skip.shape[-1]]  # 2x up, cropped to the odd size
             x = self.up_film[i](self.up_conv[i](x + skip), ctx)
-        # Head: 1 x 1 convolutions written as channel contractions (much faster than 1 x 1 conv kernels on CPU).
         h0, _, h2, _ = self.head
-        c = x.shape[1]
-        w0 = h0.weight[:, :, 0, 0]
-        hid = torch.einsum("oc,nchw->nohw", w0[:, :c], x) + (
-            torch.einsum("oc,nchw->nohw", w0[:, c:], coords) + h0.bias[:, None, None]
-        )
-        sub = torch.einsum("oc,nchw->nohw", h2.weight[:, :, 0, 0], F.relu(hid)) + h2.bias[:, None, None]
+        sub = h2(F.relu(h0(x, coords)))
         # pixel shuffle (x2) by reshape/permute: sub-pixel (a, b) of cell (i, j) -> row 2i + a, column 2j + b
         logits = sub.reshape(n, 2, 2, height, width).permute(0, 3, 1, 4, 2).reshape(n, 2 * height, 2 * width)
         if logits.shape[-2:] != (HEATMAP_H, HEATMAP_W):  # raster resolution other than 1 m

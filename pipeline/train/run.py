@@ -29,7 +29,9 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
 * ``metrics.json`` (at the start and after each task): the R matrices (``null`` where not evaluated) and the per-group summaries
   of :func:`pipeline.train.metrics.group_summary` for the groups completed so far;
 * ``buffer.json``: after each task, how many memory slots hold samples of each task;
-* ``run.json``: the params used, the environment, wall time per task;
+* ``run.json``: the params used and the environment the numbers depend on (:func:`environment`);
+* ``timing.json``: wall time per task, the commit and the CPU it ran on (committed, but no stage
+  declares it: it differs between identical runs, so DVC must not hash it);
 * ``snapshots/model_T<k>.pt``: the model's weights after row k (1-based) of the matrices, for
   each k of the ``snapshots`` argument (params ``train.snapshots``; the case-study figure's);
 * ``checkpoint.pt``: model, optimiser, learner buffers and generator, torch RNG states, R so
@@ -70,6 +72,7 @@ from pipeline.data.loader import SampleFileError, load_samples
 from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, check_keys, get, number
 from pipeline.progress import progress_bar
+from pipeline.runenv import pinned_settings
 from pipeline.tasks import GROUPS, TASKS, Task
 
 #: Sample-id stride per task (train row r of task i: ``i * ID_STRIDE + r``).
@@ -82,6 +85,8 @@ RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
 #: Matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`.
 MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
 CHECKPOINT = "checkpoint.pt"
+#: Per-run wall times and provenance: committed, not a DVC output (it varies between identical runs).
+TIMING = "timing.json"
 _CHECKPOINT_KEYS = ("identity", "units", "learner", "torch_rng", "cuda_rng", "R", "wall_time_s", "composition")
 #: Model weights after row k (1-based) is filled: ``snapshots/model_T<k>.pt`` (state dict, weights_only loadable).
 SNAPSHOT_DIR = "snapshots"
@@ -283,27 +288,39 @@ def _units(method: str, seed: int, n_tasks: int) -> list[_Unit]:
 
 
 def environment(device: torch.device) -> dict[str, Any]:
-    """Versions, device and git commit (no host name)."""
+    """What the numbers depend on (recorded in ``run.json``, hashed by DVC): versions, device, threads,
+    the pinned numeric settings of :mod:`pipeline.runenv` and the code path torch's CPU kernels take.
+    Nothing that varies between identical runs or machines of one kind (no host, CPU model, commit, time)."""
     versions = {}
     for package in ("torch", "numpy", "polars", "pyarrow", "lanelet2"):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             versions[package] = None
+    return {
+        "python": platform.python_version(),
+        **versions,
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+        "torch_threads": torch.get_num_threads(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "pinned": pinned_settings(),
+    }
+
+
+def provenance() -> dict[str, Any]:
+    """Where and from which commit a run ran (``timing.json``, not hashed: it differs between machines)."""
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = None
-    return {
-        "python": platform.python_version(),
-        **versions,
-        "device": str(device),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or None,
-        "torch_threads": torch.get_num_threads(),
-        "git_commit": commit,
-    }
+    cpu = None
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
+    return {"git_commit": commit, "machine": platform.machine(), "cpu": cpu or platform.processor() or None}
 
 
 def _to_device(obj: Any, device: torch.device) -> Any:
@@ -610,13 +627,9 @@ class Run:
         }
         write_json(self.out_dir / "metrics.json", summary)
         write_json(self.out_dir / "buffer.json", {"tasks": shorts, "after_each_task": self.composition})
+        write_json(self.out_dir / "run.json", {"config": self.identity, "environment": env})
         write_json(
-            self.out_dir / "run.json",
-            {
-                "config": self.identity,
-                "environment": env,
-                # a list, so that `dvc metrics diff` shows configuration changes, not timings
-                "wall_time_s": [{"unit": u.label, **w} for u, w in zip(self.units, self.wall)],
-            },
+            self.out_dir / TIMING,
+            {**provenance(), "wall_time_s": [{"unit": u.label, **w} for u, w in zip(self.units, self.wall)]},
         )
         return summary

@@ -6,9 +6,9 @@ gradients of B = ``compare`` random memory samples (0.1 while the memory is empt
 GSS-greedy), and admitted by the buffer's rule. Replay
 is mixed into the batch: the step minimises the mean task loss over ``concat(new, replay)``.
 
-One ``vmap`` per-sample-gradient pass over ``concat(new, memory draw)`` yields both the
-scores (its rows) and the training gradient (their weighted mean), so there is no second
-backward. The draw is ``max(compare, replay_batch)`` distinct memory samples: the first
+One per-sample-gradient pass (:func:`h2c.grads.per_sample_grads`: one batched forward and
+backward) over ``concat(new, memory draw)`` yields both the scores (its rows) and the training
+gradient (their weighted mean), so there is no second backward. The draw is ``max(compare, replay_batch)`` distinct memory samples: the first
 ``replay_batch`` are replayed, the first ``compare`` are the comparison set. All gradients
 are taken at the parameters before the update. Departures from mammoth's GSS, following
 the paper: B memory samples are drawn per batch rather than GSS's separate comparison
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from h2c.buffers import SeparationBuffer, separation_scores
-from h2c.grads import per_sample_grads, write_grad
+from h2c.grads import sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat
 
 
@@ -49,14 +49,15 @@ class GSS(Learner):
         slots, n_train, n_compare = self.memory.draw(self.replay_batch)
         drawn = slots.numel()
         full = concat(batch, self.memory.get(slots), keys=keys) if drawn else batch
-        g = per_sample_grads(self.model, self.loss_fn, full)
-        weights = torch.zeros(n + drawn, dtype=g.grads.dtype, device=g.grads.device)
+        weights = torch.zeros(n + drawn, device=self.device)
         weights[: n + n_train] = 1.0 / (n + n_train)
+        g = sample_grads(self.model, full, lambda logits: self.loss_fn(logits, full), weights=weights,
+                         per_sample=n + n_compare)
         self.optimizer.zero_grad(set_to_none=True)
-        write_grad(self.model, weights @ g.grads)
+        write_grad(self.model, g.total)
         self.optimizer.step()
         self.memory.add(batch, separation_scores(g.grads[:n], g.grads[n : n + n_compare]))
-        return float(weights @ g.losses)
+        return float(weights.to(g.losses.dtype) @ g.losses)
 
     def buffers(self) -> dict[str, Any]:
         return {"memory": self.memory}
