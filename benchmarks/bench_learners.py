@@ -7,10 +7,11 @@ A-GEM) before timing. Steps are timed in rounds: each round runs one step of eve
 freshly shuffled order (interleaved, so machine-load drift hits all methods alike), after
 ``--warmup`` untimed rounds; the table shows the median over ``--steps`` rounds and the ratio
 to Vanilla's median, both of wall time and of process CPU time (the latter is less sensitive
-to other processes on a shared machine; on CUDA only wall time is meaningful). "scoring" is one separation score computation: per-sample gradients
-(``h2c.grads.per_sample_grads``) of ``batch_size`` new and B = ``train.compare`` memory samples
-plus ``h2c.buffers.separation_scores``. Targets (step time / Vanilla): DER <= 1.6, A-GEM <= 2.2,
-GSS <= 2.5, H2C <= 3.5.
+to other processes on a shared machine; on CUDA only wall time is meaningful). "scoring" is one separation score computation as the learners do it: the Gram matrix of the
+per-sample task-loss gradients (``h2c.grads.sample_grads``, one batched forward and backward) of
+``batch_size`` new and B = ``train.compare`` memory samples, plus
+``h2c.buffers.separation_scores_from_gram``. Targets (step time / Vanilla): DER <= 1.6, A-GEM <= 2.0,
+GSS <= 2.2, H2C <= 3.0, scoring <= 1.8 (issue 14).
 
     python benchmarks/bench_learners.py                       # CPU, 1 thread
     python benchmarks/bench_learners.py --device cuda --steps 200
@@ -29,8 +30,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from h2c.buffers import separation_scores
-from h2c.grads import per_sample_grads
+from h2c.buffers import separation_scores_from_gram
+from h2c.grads import sample_grads
 from h2c.interface import Batch, Learner, concat
 from pipeline.train.learners import make_learner
 from pipeline.train.model import HeatmapPredictor, ModelConfig, resolve_device, task_loss
@@ -125,8 +126,9 @@ def main(
             _sync(dev)
             t0, c0 = time.perf_counter(), time.process_time()
             if name == "scoring":
-                grads = per_sample_grads(scorer, task_loss, concat(batch, {k: v.to(dev) for k, v in memory.items()})).grads
-                separation_scores(grads[:bs], grads[bs:])
+                scored = concat(batch, {k: v.to(dev) for k, v in memory.items()})
+                g = sample_grads(scorer, scored, lambda logits: task_loss(logits, scored), gram=True)
+                separation_scores_from_gram(g.gram, bs)
             else:
                 learners[name].observe(batch)
             _sync(dev)

@@ -118,6 +118,18 @@ def separation_scores(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
     return (1.0 + cos.max(dim=1).values).clamp(0.0, 2.0)
 
 
+def separation_scores_from_gram(gram: Tensor, n_new: int) -> Tensor:
+    """:func:`separation_scores` from the Gram matrix ``gram`` [N + B, N + B] of the N new samples'
+    gradients followed by the B memory samples' (dot products only: the gradients themselves are not
+    needed). Same conventions: a zero gradient has cosine 0 with everything; B = 0 gives FIRST_SCORE."""
+    b = gram.shape[0] - n_new
+    if b == 0:
+        return torch.full((n_new,), FIRST_SCORE, dtype=gram.dtype, device=gram.device)
+    norms = gram.diagonal().clamp(min=0.0).sqrt().clamp(min=1e-12)  # F.normalize's eps
+    cos = gram[:n_new, n_new:] / (norms[:n_new, None] * norms[None, n_new:])
+    return (1.0 + cos.max(dim=1).values).clamp(0.0, 2.0)
+
+
 class SeparationBuffer(MemoryBuffer):
     """Separation buffer M_sp (paper Algorithm 1, GSS-greedy), given each new sample's score.
 

@@ -64,22 +64,33 @@ def _linear(module: nn.Linear, inputs: tuple, g: Tensor) -> dict[str, Tensor]:
     return out
 
 
+#: Output positions up to which a conv's per-sample weight gradient takes im2col + one batched product
+#: rather than the grouped-convolution kernel (measured on the default model: its 6 x 3 level).
+IM2COL_MAX_POSITIONS = 32
+
+
 def conv2d_weight_grads(module: nn.Conv2d, x: Tensor, g: Tensor) -> dict[str, Tensor]:
     """Per-sample gradients of a Conv2d's weight (and bias) from its input ``x`` [N, C_in, H, W] and
-    output gradient ``g`` [N, C_out, H', W']: the weight-gradient kernel of one grouped convolution
-    with the samples as groups (input channels zero-padded to a multiple of 8, where the CPU kernels
-    are fastest); a 1 x 1 conv is one batched matrix product."""
+    output gradient ``g`` [N, C_out, H', W']: on large maps the weight-gradient kernel of one grouped
+    convolution with the samples as groups (input channels zero-padded to a multiple of 8, where the
+    CPU kernels are fastest); on small maps im2col and one batched matrix product; a 1 x 1 conv is
+    one batched matrix product. The result has ``x``'s channels (a caller that pads ``x`` slices)."""
     if module.groups != 1 or module.padding_mode != "zeros" or isinstance(module.padding, str):
         raise UnsupportedLayerError(f"Conv2d with groups={module.groups}, padding={module.padding!r}, "
                                     f"padding_mode={module.padding_mode!r}: no per-sample rule (groups 1, zero padding)")
     n, c_in = x.shape[:2]
     c_out = g.shape[1]
     out = {}
+    positions = g.shape[2] * g.shape[3]
     if module.kernel_size == (1, 1) and module.stride == (1, 1) and module.padding == (0, 0):
-        out["weight"] = torch.bmm(g.reshape(n, c_out, -1), x.reshape(n, c_in, -1).transpose(1, 2)).view(n, *module.weight.shape)
+        out["weight"] = torch.bmm(g.reshape(n, c_out, -1), x.reshape(n, c_in, -1).transpose(1, 2)).view(
+            n, c_out, c_in, 1, 1)
+    elif positions <= IM2COL_MAX_POSITIONS:  # small maps: im2col and one batched product are faster
+        cols = F.unfold(x, module.kernel_size, dilation=module.dilation, padding=module.padding, stride=module.stride)
+        out["weight"] = torch.bmm(g.reshape(n, c_out, -1), cols.transpose(1, 2)).view(n, c_out, c_in, *module.kernel_size)
     else:
         pad = -c_in % 8
-        xp = F.pad(x, (0, 0, 0, 0, 0, pad)) if pad else x
+        xp = F.pad(x, (0, 0, 0, 0, 0, pad)) if pad else x  # (the coordinate conv builds its input padded already)
         weight = module.weight.new_empty(1).expand(n * c_out, c_in + pad, *module.kernel_size)  # shape only
         _, w, _ = torch.ops.aten.convolution_backward(
             g.reshape(1, n * c_out, *g.shape[2:]), xp.reshape(1, n * (c_in + pad), *x.shape[2:]), weight, None,
@@ -101,9 +112,12 @@ def _conv_transpose2d(module: nn.ConvTranspose2d, inputs: tuple, g: Tensor) -> d
             or module.dilation != (1, 1) or module.groups != 1):
         raise UnsupportedLayerError("ConvTranspose2d: per-sample rule only for kernel = stride, no padding, groups 1")
     x = inputs[0]
-    n, _, h, w = x.shape
-    g6 = g[:, :, : h * kh, : w * kw].reshape(n, g.shape[1], h, kh, w, kw)
-    out = {"weight": torch.einsum("nihw,nohawb->nioab", x, g6)}
+    n, c_in, h, w = x.shape
+    c_out = g.shape[1]
+    # out[n, 2h + a, 2w + b] = sum_i x[n, i, h, w] W[i, o, a, b]: each output cell sees one input cell
+    g6 = g[:, :, : h * kh, : w * kw].reshape(n, c_out, h, kh, w, kw).permute(0, 1, 3, 5, 2, 4)
+    prod = torch.bmm(g6.reshape(n, c_out * kh * kw, h * w), x.reshape(n, c_in, h * w).transpose(1, 2))
+    out = {"weight": prod.view(n, c_out, kh, kw, c_in).permute(0, 4, 1, 2, 3)}
     if module.bias is not None:
         out["bias"] = g.sum((2, 3))
     return out
@@ -140,7 +154,8 @@ def _rule(module: nn.Module) -> LayerRule | None:
 
 # -- the fast path ---------------------------------------------------------------------------------
 class WeightedGrads(NamedTuple):
-    grads: Tensor  #: [K, P] per-sample gradients of the first K row losses (unweighted)
+    grads: Tensor | None  #: [K, P] per-sample gradients of the first K row losses (unweighted); None with gram
+    gram: Tensor | None  #: [K, K] their Gram matrix (dot products), with ``gram=True``
     total: Tensor  #: [P] sum over all N rows of weight_i x gradient of row loss i
     losses: Tensor  #: [N] row losses (unweighted, detached)
     logits: Tensor  #: [N, ...] model outputs (detached), from the same forward pass
@@ -165,27 +180,24 @@ def _layers(model: nn.Module, params: dict[str, Tensor]) -> dict[int, tuple[str,
     return layers
 
 
-def _rows(args: tuple, n: int, k: int) -> tuple:
-    """The first ``k`` rows of every batched tensor argument (leading dimension ``n``); others as they are."""
-    return tuple(a[:k] if isinstance(a, Tensor) and a.dim() and a.shape[0] == n else a for a in args)
-
-
 def sample_grads(
     model: nn.Module,
     batch: Batch,
     row_loss: Callable[[Tensor], Tensor],
     weights: Tensor | None = None,
     per_sample: int | None = None,
+    gram: bool = False,
 ) -> WeightedGrads:
     """Per-sample gradients of the first ``per_sample`` (default: all) row losses and the weighted
     total gradient of all rows, at the current parameters, from one forward and one backward.
 
     ``row_loss`` maps the logits [N, ...] to a loss per row [N] in which row i depends on row i of
     the logits only (the task loss, the distillation error). ``weights`` [N] (default: none, and
-    ``total`` is zeros) weight the rows in ``total``. The backward runs on the weighted sum, so that
-    autograd's own kernels give ``total``; the per-sample rows come from the layer rules and are
-    divided by their weight again (a row of weight 0 is back-propagated with weight 1 and taken out
-    of ``total``). Builds no ``.grad``.
+    ``total`` is zeros) weight the rows in ``total``. The backward runs on the weighted sum (a
+    per-sample row of weight 0 with weight 1), autograd computes only the layers' output gradients,
+    and each layer's rule gives its per-row weight gradients, from which come ``total`` and the
+    per-sample rows. With ``gram=True`` the per-sample rows are never concatenated: only their Gram
+    matrix is returned, summed layer by layer (all that cosine scores need). Builds no ``.grad``.
     """
     params = trainable(model)
     layers = _layers(model, params)
@@ -203,39 +215,32 @@ def sample_grads(
     losses = row_loss(logits)
     n = losses.shape[0]
     k = n if per_sample is None else per_sample
-    want_total = weights is not None
-    native_total = want_total and k < n  # else total = weights @ rows, no weight-gradient kernels at all
-    w = weights.to(losses.dtype) if want_total else torch.zeros(n, dtype=losses.dtype, device=losses.device)
-    scale = w.clone()
-    scale[:k] = torch.where(w[:k] == 0, torch.ones_like(w[:k]), w[:k])  # the backward weights
+    w = weights.to(losses.dtype) if weights is not None else torch.zeros(n, dtype=losses.dtype, device=losses.device)
+    scale = w.clone()  # the backward weights
+    scale[:k] = torch.where(w[:k] == 0, torch.ones_like(w[:k]), w[:k])
+    nonzero = scale != 0
+    inv = torch.where(nonzero, 1.0 / torch.where(nonzero, scale, torch.ones_like(scale)), torch.zeros_like(scale))
+    coef = w * inv  # row i's share of total: 1, or 0 for a per-sample row of weight 0
     outputs = [out for _, _, out in records]
-    inputs = outputs + (list(params.values()) if native_total else [])
-    grads = torch.autograd.grad((losses * scale).sum(), inputs, allow_unused=True) if inputs else ()
-    per: dict[str, Tensor] = {}
+    grads = torch.autograd.grad((losses * scale).sum(), outputs, allow_unused=True) if outputs else ()
+    per: dict[str, Tensor] = {}  # parameter name -> [N, numel]: gradient of scale_i x loss_i
     with torch.no_grad():
-        for (module, args, out), g in zip(records, grads[: len(outputs)]):
+        for (module, args, out), g in zip(records, grads):
             prefix, rule = layers[id(module)]
-            g = (g if g is not None else torch.zeros_like(out))[:k]
-            for name, value in rule(module, _rows(args, n, k), g).items():
-                key = prefix + name
+            for name, value in rule(module, args, g if g is not None else torch.zeros_like(out)).items():
+                key, value = prefix + name, value.reshape(n, -1)
                 per[key] = per[key] + value if key in per else value
-        flat = torch.cat(
-            [(per[name] if name in per else p.new_zeros(k, *p.shape)).reshape(k, -1) for name, p in params.items()],
-            dim=1,
-        )
+        rows = [per[name] if name in per else p.new_zeros(n, p.numel()) for name, p in params.items()]
+        total = torch.cat([coef.to(r.dtype) @ r for r in rows]) if weights is not None else \
+            losses.new_zeros(sum(p.numel() for p in params.values()))
+        inv_k = inv[:k].to(losses.dtype)
+        if gram:
+            raw = sum(r[:k] @ r[:k].T for r in rows)
+            return WeightedGrads(None, raw * inv_k[:, None] * inv_k[None, :], total, losses.detach(), logits.detach())
+        flat = torch.cat([r[:k] for r in rows], dim=1)
         if bool((scale[:k] != 1).any()):
-            flat.mul_((1.0 / scale[:k, None]).to(flat.dtype))
-        if not want_total:
-            total = flat.new_zeros(flat.shape[1])
-        elif not native_total:
-            total = w.to(flat.dtype) @ flat
-        else:
-            total = torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
-                               for g, p in zip(grads[len(outputs):], params.values())])
-            zero = (w[:k] == 0).to(flat.dtype)
-            if bool(zero.any()):
-                total = total - zero @ flat
-    return WeightedGrads(flat, total, losses.detach(), logits.detach())
+            flat = flat * inv_k[:, None]
+    return WeightedGrads(flat, None, total, losses.detach(), logits.detach())
 
 
 def per_sample_grads(model: nn.Module, loss_fn: LossFn, batch: Batch) -> PerSampleGrads:

@@ -36,7 +36,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from h2c.buffers import MemoryBuffer, ReservoirBuffer, SeparationBuffer, separation_scores
+from h2c.buffers import (
+    MemoryBuffer,
+    ReservoirBuffer,
+    SeparationBuffer,
+    separation_scores,
+    separation_scores_from_gram,
+)
 from h2c.grads import per_sample_grads_reference, sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
 from h2c.loss import LOGITS_INIT, distillation_error, replay_loss
@@ -116,17 +122,17 @@ class H2C(Learner):
                 losses.append(distillation_error(logits[cp_end:], sp_train[LOGITS_INIT]))
             return torch.cat(losses)
 
-        w = torch.zeros(cp_end + n_sp_train, device=self.device)
+        w = torch.zeros(cp_end + n_sp_train, dtype=torch.float64, device=self.device)  # cast to the loss dtype later
         w[:n] = 1.0 / n
         if n_sp_train:  # the rest of the draw is compare-only: weight 0
             w[n : n + n_sp_train] = w[cp_end:] = self.alpha / n_sp_train
         if n_cp:
             w[head:cp_end] = self.beta / n_cp
-        g = sample_grads(self.model, rows, row_loss, weights=w, per_sample=n + n_compare)
+        g = sample_grads(self.model, rows, row_loss, weights=w, per_sample=n + n_compare, gram=True)
         self.optimizer.zero_grad(set_to_none=True)
         write_grad(self.model, g.total)
         self.optimizer.step()
-        q = separation_scores(g.grads[:n], g.grads[n : n + n_compare])
+        q = separation_scores_from_gram(g.gram, n)
         return float(w.to(g.losses.dtype) @ g.losses), g.logits[:n], q
 
     def _plain_step(

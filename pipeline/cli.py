@@ -8,10 +8,19 @@ from rich.console import Console
 
 from pipeline.errors import clean_errors
 from pipeline.profiles import apply_profile
+from pipeline.runenv import pin_process
 from pipeline.stages import aggregate, preprocess, reference, simulate, train
 from pipeline.sweep import cli as sweep_cli
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Stages of the H2C reproduction pipeline.")
+
+
+@app.callback()
+def _pinned() -> None:
+    """Every command runs in the stages' pinned environment (pipeline.runenv), as under dvc repro."""
+    pin_process()
+
+
 app.command("simulate", help="Write INTERACTION-format tracks on the real maps.")(simulate.main)
 app.command("preprocess", help="Turn tracks and maps into Parquet samples.")(preprocess.main)
 app.command("train", help="Run one (method, seed, buffer size) over the task stream.")(train.main)
@@ -27,3 +36,29 @@ def profile(name: str = typer.Argument(..., help="Profile name: default or paper
             params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file.")) -> None:
     changed = apply_profile(name, params)
     Console().print(f"{params}: profile {name}: " + (", ".join(changed) if changed else "no change"), highlight=False)
+
+
+@app.command("verify", help="Reproduce upstream stages and one short run in a temporary clone of HEAD and "
+                            "compare their outputs' md5 with the committed dvc.lock.")
+@clean_errors
+def verify(targets: list[str] = typer.Argument(None, help="dvc repro targets (default: train-nomem@vanilla-0 "
+                                                          "and every stage upstream of it)."),
+           keep: bool = typer.Option(False, "--keep", help="Keep the temporary clone.")) -> None:
+    from rich.table import Table
+
+    from pipeline.verify import DEFAULT_TARGETS, verify as run_verify
+
+    console = Console()
+    commit, checks = run_verify(Path("."), tuple(targets or DEFAULT_TARGETS), keep=keep,
+                                echo=lambda s: console.print(s, highlight=False))
+    table = Table(title=f"outputs reproduced from {commit[:12]} against its dvc.lock")
+    for column in ("stage", "output", "committed md5", "reproduced md5", ""):
+        table.add_column(column)
+    for c in checks:
+        table.add_row(c.stage, c.path, (c.committed or "–")[:12], (c.reproduced or "–")[:12],
+                      "[green]match[/]" if c.matches else "[red]DIFFERS[/]")
+    console.print(table)
+    bad = [c for c in checks if not c.matches]
+    console.print(f"{len(checks) - len(bad)} of {len(checks)} outputs match", highlight=False)
+    if bad or not checks:
+        raise typer.Exit(1)

@@ -91,10 +91,15 @@ def pinned_settings() -> dict[str, str | None]:
 
 
 def pin_stage(module: str) -> None:
-    """Re-execute this process in :func:`stage_env` when it runs ``module`` as ``__main__`` and its
-    environment differs; a no-op on import (tests, ``h2c-stage``) and once the environment is right."""
-    if module != "__main__":
-        return
+    """:func:`pin_process` when ``module`` runs as ``__main__`` (``python -m pipeline.stages.<name>``);
+    a no-op on import (tests; ``h2c-stage`` pins in its own callback)."""
+    if module == "__main__":
+        pin_process()
+
+
+def pin_process() -> None:
+    """Re-execute this process, the same command line, in :func:`stage_env` when its environment
+    differs; a no-op once it is right."""
     env = stage_env(os.environ)
     if env == dict(os.environ):
         return

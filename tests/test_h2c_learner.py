@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 import h2c.learner
-from h2c.buffers import separation_scores
+from h2c.buffers import separation_scores, separation_scores_from_gram
 from h2c.grads import flat_grad, per_sample_grads
 from h2c.interface import select
 from h2c.learner import H2C
@@ -77,6 +77,26 @@ def assert_buffers_equal(a: H2C, b: H2C, exact: bool = True) -> None:
         assert same(a.separation.scores, b.separation.scores)
 
 
+def spy_scores(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Tensor]]:
+    """Record every scoring of the learner, from gradients (plain path) or their Gram matrix (fused
+    path): the scores, and the Gram matrix of the B memory gradients compared against."""
+    calls: list[dict[str, Tensor]] = []
+
+    def direct(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
+        q = separation_scores(new_grads, memory_grads)
+        calls.append({"q": q, "memory_gram": memory_grads @ memory_grads.T})
+        return q
+
+    def from_gram(gram: Tensor, n_new: int) -> Tensor:
+        q = separation_scores_from_gram(gram, n_new)
+        calls.append({"q": q, "memory_gram": gram[n_new:, n_new:]})
+        return q
+
+    monkeypatch.setattr(h2c.learner, "separation_scores", direct)
+    monkeypatch.setattr(h2c.learner, "separation_scores_from_gram", from_gram)
+    return calls
+
+
 def test_replay_loss_is_task_loss_plus_mean_squared_distillation() -> None:
     mem = fake_batch(4, 1)
     logits = torch.randn(4, *OUT)
@@ -118,59 +138,44 @@ def test_h2c_loss_is_the_sum_of_its_terms(fused: bool, kw: dict) -> None:
 
 
 def test_fused_gradient_and_scores_equal_the_plain_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Float64, so that Adam's normalisation of near-zero gradient entries does not amplify rounding."""
-    scores: dict[bool, list[Tensor]] = {True: [], False: []}
-    mode = [True]
-
-    def spy(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
-        q = separation_scores(new_grads, memory_grads)
-        scores[mode[0]].append(q)
-        return q
-
-    monkeypatch.setattr(h2c.learner, "separation_scores", spy)
+    """The fast path (one pass, layer rules, Gram scores) against the plain one (ordinary backward, vmap
+    per-sample gradients). Float64, so that Adam's normalisation of near-zero gradient entries does not
+    amplify rounding."""
+    calls = spy_scores(monkeypatch)
     f64 = torch.float64
     fused, plain = make(1, f64, beta=0.5, fused=True), make(1, f64, beta=0.5, fused=False)
+    scores: dict[bool, list[Tensor]] = {True: [], False: []}
     for s in range(6):
         batch = fake_batch(8, 20 + s, f64)
-        mode[0] = True
         loss_f = fused.observe(batch)
-        mode[0] = False
+        scores[True].append(calls[-1]["q"])
         loss_p = plain.observe(batch)
+        scores[False].append(calls[-1]["q"])
         assert loss_f == pytest.approx(loss_p, rel=1e-12)
         g_f, g_p = flat_grad(fused.model), flat_grad(plain.model)
         assert g_p.norm() > 0 and torch.allclose(g_f, g_p, rtol=1e-10, atol=1e-12)
     for a, b in zip(fused.model.parameters(), plain.model.parameters()):
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
-    assert len(scores[True]) == len(scores[False]) == 6
+    assert len(calls) == 12
     assert all(torch.allclose(a, b, rtol=1e-10) for a, b in zip(scores[True], scores[False]))
     assert_buffers_equal(fused, plain, exact=False)
 
 
 @pytest.mark.parametrize("fused", [True, False])
 def test_scores_compare_against_b_distinct_memory_samples(monkeypatch: pytest.MonkeyPatch, fused: bool) -> None:
-    compared: list[Tensor] = []
-
-    def spy(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
-        compared.append(memory_grads)
-        return separation_scores(new_grads, memory_grads)
-
-    monkeypatch.setattr(h2c.learner, "separation_scores", spy)
+    calls = spy_scores(monkeypatch)
     learner = make(2, buffer_size=40, compare=8, replay_batch=4, fused=fused)  # |M_sp| = 20
     run(learner, range(1, 5))
-    assert [g.shape[0] for g in compared] == [0, 8, 8, 8]  # empty memory, then B = 8 (> replay_batch)
-    for g in compared[1:]:
-        assert torch.cdist(g, g).add(torch.eye(8) * 1e9).min() > 0  # pairwise distinct samples
+    assert [c["memory_gram"].shape[0] for c in calls] == [0, 8, 8, 8]  # empty memory, then B = 8 (> replay_batch)
+    for c in calls[1:]:
+        g = c["memory_gram"]
+        dist2 = g.diagonal()[:, None] + g.diagonal()[None, :] - 2 * g  # squared distances between the gradients
+        assert dist2.add(torch.eye(8) * 1e9).min() > 0  # pairwise distinct samples
 
 
 @pytest.mark.parametrize("fused", [True, False])
 def test_new_and_memory_samples_are_scored_with_the_task_loss(monkeypatch: pytest.MonkeyPatch, fused: bool) -> None:
     """Algorithm 1: one loss l for the new sample's gradient and the memory samples' (not the replay loss)."""
-    got: list[Tensor] = []
-
-    def spy(new_grads: Tensor, memory_grads: Tensor) -> Tensor:
-        got.append(separation_scores(new_grads, memory_grads))
-        return got[-1]
-
     learner = make(8, fused=fused)
     run(learner, range(1, 4))  # stored logits_init now differ from the model's logits
     batch = fake_batch(8, 9)
@@ -183,9 +188,9 @@ def test_new_and_memory_samples_are_scored_with_the_task_loss(monkeypatch: pytes
     with_replay_loss = separation_scores(new_grads, per_sample_grads(model, replay_loss(task_loss), compared).grads)
     assert not torch.allclose(want, with_replay_loss, atol=1e-4)  # the check can tell the two losses apart
     learner.generator.set_state(state)
-    monkeypatch.setattr(h2c.learner, "separation_scores", spy)
+    calls = spy_scores(monkeypatch)
     learner.observe(batch)
-    assert len(got) == 1 and torch.allclose(got[0], want, atol=1e-5)
+    assert len(calls) == 1 and torch.allclose(calls[0]["q"], want, atol=1e-5)
 
 
 @pytest.mark.parametrize("fused", [True, False])

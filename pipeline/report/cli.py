@@ -240,8 +240,11 @@ def _metrics_at(rev: Optional[str], target: str) -> dict[str, Any]:
 def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."),
          b_rev: Optional[str] = typer.Argument(None, help="New git revision (default: the workspace)."),
          metric: Optional[list[Metric]] = METRIC,
-         target: str = typer.Option("reports/metrics.json", "--target", help="Metrics file to compare.")) -> None:
-    """This project's tables at two revisions: every changed cell as old → new (Δ), one table per metric."""
+         target: str = typer.Option("reports/metrics.json", "--target", help="Metrics file to compare."),
+         params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file (train.runs_dir, "
+                                                                           "report.confidence).")) -> None:
+    """This project's tables at two revisions: every changed cell as old → new (Δ), one table per metric;
+    then, from the runs' per-seed numbers paired by seed, whether each change is beyond seed noise."""
     old, new = _flatten(_metrics_at(a_rev, target)), _flatten(_metrics_at(b_rev, target))
     families = [m.value for m in metric] if metric else ["fde", "mr"]
     console = Console()
@@ -276,3 +279,30 @@ def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."
             if any_row:
                 console.print(table)
     console.print(f"{changed} cell(s) changed" if changed else "no change")
+    if changed:
+        _noise_verdict(a_rev, b_rev, families, params, console)
+
+
+def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params: Path, console: Console) -> None:
+    from pipeline.params import get, load_params
+    from pipeline.report.seed_diff import seed_diffs
+
+    p = load_params(params)
+    confidence = float(get(p, "report.confidence", str(params)))
+    diffs = [d for d in seed_diffs(a_rev, b_rev, str(get(p, "train.runs_dir", str(params))), confidence)
+             if d.metric.split("_")[0] in families and d.mean != 0.0]
+    table = RichTable(title=f"per-seed paired differences (new − old), {confidence:.0%} t interval over seeds",
+                      title_justify="left")
+    for column in ("group", "method", "buffer", "metric", "seeds", "mean Δ", "interval", "verdict"):
+        table.add_column(column)
+    beyond = 0
+    for d in sorted(diffs, key=lambda d: (d.group, d.method, d.buffer, d.metric)):
+        beyond += d.beyond_noise
+        table.add_row(d.group, LABELS.get(d.method, d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
+                      f"±{d.half:.3f}" if d.n >= 2 else "–",
+                      "[red]beyond seed noise[/]" if d.beyond_noise else "within seed noise")
+    if diffs:
+        console.print(table)
+    console.print(f"{beyond} of {len(diffs)} changed per-seed summaries beyond seed noise: "
+                  + ("another result" if beyond else "consistent with another machine or library build"),
+                  highlight=False)

@@ -17,7 +17,7 @@ conditioned by FiLM on an agent context (per-agent MLP over the masked, flattene
 and mean pooling over the neighbours; the target's own embedding kept apart) at every decoder level, and
 read out by 1 x 1 convolutions (which also see the coordinates) as four sub-pixel logits per raster cell,
 rearranged (pixel shuffle) into a grid twice as fine: exactly 174 x 92 at the default 1 m raster; other
-resolutions are bilinearly resized to 174 x 92.
+resolutions are bilinearly resized to 174 x 92 (:func:`bilinear_matrix`).
 
 Per-sample gradients: every parametrised module has a rule of ``h2c.grads`` (the fast path: one batched
 forward and backward; ``_CoordConv`` and ``_Pointwise`` bring their own), and the module is also
@@ -138,8 +138,14 @@ class _CoordConv(nn.Conv2d):
     def per_sample_grads(self, inputs: tuple, grad_output: Tensor) -> dict[str, Tensor]:
         """``h2c.grads`` rule: the plain conv rule on the concatenated input."""
         x, coords = inputs
-        full = torch.cat([x, coords.expand(x.shape[0], *coords.shape[1:])], dim=1)
-        return conv2d_weight_grads(self, full, grad_output)
+        n, c_x = x.shape[:2]
+        c_in = c_x + coords.shape[1]
+        full = x.new_zeros(n, c_in + (-c_in % 8), *x.shape[2:])  # padded to a multiple of 8 channels at once
+        full[:, :c_x] = x
+        full[:, c_x:c_in] = coords
+        grads = conv2d_weight_grads(self, full, grad_output)
+        grads["weight"] = grads["weight"][:, :, :c_in]
+        return grads
 
 
 class _Pointwise(nn.Conv2d):
@@ -272,10 +278,20 @@ class HeatmapPredictor(nn.Module):
         sub = h2(F.relu(h0(x, coords)))
         # pixel shuffle (x2) by reshape/permute: sub-pixel (a, b) of cell (i, j) -> row 2i + a, column 2j + b
         logits = sub.reshape(n, 2, 2, height, width).permute(0, 3, 1, 4, 2).reshape(n, 2 * height, 2 * width)
-        if logits.shape[-2:] != (HEATMAP_H, HEATMAP_W):  # raster resolution other than 1 m
-            logits = F.interpolate(logits[:, None], size=(HEATMAP_H, HEATMAP_W), mode="bilinear", align_corners=False)
-            logits = logits[:, 0]
+        if logits.shape[-2:] != (HEATMAP_H, HEATMAP_W):  # raster resolution other than 1 m: bilinear resize
+            rows = bilinear_matrix(HEATMAP_H, logits.shape[-2], logits)
+            cols = bilinear_matrix(HEATMAP_W, logits.shape[-1], logits)
+            logits = rows @ logits @ cols.T
         return logits
+
+
+def bilinear_matrix(size_out: int, size_in: int, like: Tensor) -> Tensor:
+    """``[size_out, size_in]`` weights of 1-D linear interpolation (``align_corners=False``, as
+    ``F.interpolate``), on ``like``'s device and dtype. A bilinear resize of ``x [..., H, W]`` is
+    ``A_H @ x @ A_W.T``: two small matrix products, forward and backward, instead of the CPU's slow
+    ``upsample_bilinear2d`` backward (2.7 ms against 7.5 ms for 32 heatmaps)."""
+    eye = torch.eye(size_in, device=like.device, dtype=like.dtype)
+    return F.interpolate(eye[None], size=size_out, mode="linear", align_corners=False)[0].T
 
 
 # -- grid <-> metres --------------------------------------------------------------------------------
@@ -330,7 +346,9 @@ def focal_loss(
     flat = logits.reshape(n, HEATMAP_H * HEATMAP_W)
     pos_idx = (row * HEATMAP_W + col)[:, None]  # [N, 1]
     # Constant (label-only) weights: (1 - Y)^beta on the negatives, 0 on the positive pixel.
-    neg_weight = ((1.0 - gauss) ** beta).reshape(n, -1).scatter(1, pos_idx, 0.0)
+    far = 1.0 - gauss
+    penalty = (far * far) * (far * far) if beta == 4.0 else far**beta  # two squares: pow(4) is slow on CPU
+    neg_weight = penalty.reshape(n, -1).scatter(1, pos_idx, 0.0)
     log_1mp = F.logsigmoid(-flat)  # log(1 - p)
     p = torch.exp(flat + log_1mp)  # sigmoid: log p = logit + log(1 - p)
     p_alpha = p * p if alpha == 2.0 else p**alpha

@@ -30,7 +30,8 @@ Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files a
   of :func:`pipeline.train.metrics.group_summary` for the groups completed so far;
 * ``buffer.json``: after each task, how many memory slots hold samples of each task;
 * ``run.json``: the params used and the environment the numbers depend on (:func:`environment`);
-* ``timing.json``: wall time per task, the commit and the CPU it ran on (committed, but no stage
+* ``timing.json``: wall time per task, the process's CPU times and page faults, the commit and the
+  CPU it ran on (committed, but no stage
   declares it: it differs between identical runs, so DVC must not hash it);
 * ``snapshots/model_T<k>.pt``: the model's weights after row k (1-based) of the matrices, for
   each k of the ``snapshots`` argument (params ``train.snapshots``; the case-study figure's);
@@ -49,6 +50,7 @@ import io
 import math
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import time
@@ -321,6 +323,15 @@ def provenance() -> dict[str, Any]:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
     return {"git_commit": commit, "machine": platform.machine(), "cpu": cpu or platform.processor() or None}
+
+
+def process_times() -> dict[str, float]:
+    """This process's CPU time so far (user, system, s), minor page faults and peak memory (MiB); a
+    resumed run counts from its resume. The sweep's benchmark reads them: system time above ~10 % of
+    the CPU time means the allocator returns memory to the kernel after every step."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return {"user_s": round(usage.ru_utime, 2), "system_s": round(usage.ru_stime, 2),
+            "minor_faults": usage.ru_minflt, "max_rss_mib": round(usage.ru_maxrss / 1024, 1)}
 
 
 def _to_device(obj: Any, device: torch.device) -> Any:
@@ -630,6 +641,7 @@ class Run:
         write_json(self.out_dir / "run.json", {"config": self.identity, "environment": env})
         write_json(
             self.out_dir / TIMING,
-            {**provenance(), "wall_time_s": [{"unit": u.label, **w} for u, w in zip(self.units, self.wall)]},
+            {**provenance(), "process": process_times(),
+             "wall_time_s": [{"unit": u.label, **w} for u, w in zip(self.units, self.wall)]},
         )
         return summary

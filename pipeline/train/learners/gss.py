@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from h2c.buffers import SeparationBuffer, separation_scores
+from h2c.buffers import SeparationBuffer, separation_scores_from_gram
 from h2c.grads import sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat
 
@@ -49,14 +49,14 @@ class GSS(Learner):
         slots, n_train, n_compare = self.memory.draw(self.replay_batch)
         drawn = slots.numel()
         full = concat(batch, self.memory.get(slots), keys=keys) if drawn else batch
-        weights = torch.zeros(n + drawn, device=self.device)
+        weights = torch.zeros(n + drawn, dtype=torch.float64, device=self.device)
         weights[: n + n_train] = 1.0 / (n + n_train)
         g = sample_grads(self.model, full, lambda logits: self.loss_fn(logits, full), weights=weights,
-                         per_sample=n + n_compare)
+                         per_sample=n + n_compare, gram=True)
         self.optimizer.zero_grad(set_to_none=True)
         write_grad(self.model, g.total)
         self.optimizer.step()
-        self.memory.add(batch, separation_scores(g.grads[:n], g.grads[n : n + n_compare]))
+        self.memory.add(batch, separation_scores_from_gram(g.gram, n))
         return float(weights.to(g.losses.dtype) @ g.losses)
 
     def buffers(self) -> dict[str, Any]:

@@ -1,0 +1,80 @@
+"""Is a difference between two reproductions beyond seed noise? (``h2c-report diff``'s verdict column)
+
+Per run directory ``<runs_dir>/<method>/bs<buffer>/seed<seed>/metrics.json`` at two git revisions (or
+the workspace), the per-seed group summaries are paired by seed, and for each (group, method, buffer,
+metric) the paired t interval of (new − old) over the shared seeds is computed at the tables'
+confidence (params ``report.confidence``), as the tables' † test does. A difference whose interval
+holds 0 is "within seed noise" (another machine, another library build), one whose interval excludes
+0 is "beyond seed noise" (another result).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.errors import InputError
+
+_RUN = re.compile(r"^(?P<method>[^/]+)/bs(?P<buffer>\d+)/seed(?P<seed>\d+)/metrics\.json$")
+
+
+@dataclass(frozen=True)
+class SeedDiff:
+    group: str
+    method: str
+    buffer: int
+    metric: str
+    n: int  #: shared seeds
+    mean: float  #: mean of (new - old) over them
+    half: float  #: half-width of the paired t interval (nan when n < 2)
+
+    @property
+    def beyond_noise(self) -> bool:
+        return self.n >= 2 and abs(self.mean) > self.half
+
+
+def _runs_at(rev: str | None, runs_dir: str) -> dict[tuple[str, int, int], dict]:
+    """{(method, buffer, seed): metrics.json} of every run at ``rev`` (None: the workspace)."""
+    out: dict[tuple[str, int, int], dict] = {}
+    if rev is None:
+        for path in Path(runs_dir).glob("*/bs*/seed*/metrics.json"):
+            m = _RUN.match(path.relative_to(runs_dir).as_posix())
+            if m:
+                out[(m["method"], int(m["buffer"]), int(m["seed"]))] = json.loads(path.read_text())
+        return out
+    listed = subprocess.run(["git", "ls-tree", "-r", "--name-only", rev, "--", runs_dir], capture_output=True, text=True)
+    if listed.returncode != 0:
+        raise InputError(f"git revision {rev!r}: {listed.stderr.strip() or 'not found'}")
+    for name in listed.stdout.split():
+        m = _RUN.match(name[len(runs_dir.rstrip('/')) + 1:])
+        if m:
+            text = subprocess.run(["git", "show", f"{rev}:{name}"], capture_output=True, text=True, check=True).stdout
+            out[(m["method"], int(m["buffer"]), int(m["seed"]))] = json.loads(text)
+    return out
+
+
+def seed_diffs(old_rev: str | None, new_rev: str | None, runs_dir: str, confidence: float) -> list[SeedDiff]:
+    """One :class:`SeedDiff` per (group, method, buffer, metric) present at both revisions."""
+    from scipy import stats
+
+    old, new = _runs_at(old_rev, runs_dir), _runs_at(new_rev, runs_dir)
+    pairs: dict[tuple[str, str, int, str], list[float]] = {}
+    for key in sorted(set(old) & set(new)):
+        method, buffer, _ = key
+        for group, values in (new[key].get("groups") or {}).items():
+            for metric, v in values.items():
+                o = ((old[key].get("groups") or {}).get(group) or {}).get(metric)
+                if v is not None and o is not None:
+                    pairs.setdefault((group, method, buffer, metric), []).append(float(v) - float(o))
+    out = []
+    for (group, method, buffer, metric), d in pairs.items():
+        n, mean = len(d), sum(d) / len(d)
+        half = math.nan
+        if n >= 2:
+            sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1))
+            half = float(stats.t.ppf(0.5 + confidence / 2.0, n - 1)) * sd / math.sqrt(n)
+        out.append(SeedDiff(group, method, buffer, metric, n, mean, half))
+    return out
