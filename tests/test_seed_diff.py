@@ -21,3 +21,14 @@ def test_a_change_is_beyond_seed_noise_only_when_the_paired_interval_excludes_ze
     assert (d.group, d.method, d.buffer, d.metric, d.n) == ("IV", "h2c", 200, "fde_bwt", 3)
     assert d.mean == pytest.approx(sum(new.values()) / 3 - 1.0)
     assert d.beyond_noise is beyond
+
+
+def test_the_verdict_allows_the_count_that_chance_gives_over_many_summaries() -> None:
+    def diffs(beyond: int, total: int) -> list[seed_diff.SeedDiff]:
+        return [seed_diff.SeedDiff("IV", "h2c", 200, f"m{i}", 3, 1.0 if i < beyond else 0.1, 0.5) for i in range(total)]
+
+    chance = seed_diff.verdict(diffs(18, 347), 0.95)  # 5 % of 347 is 17.4
+    assert (chance.changed, chance.beyond) == (347, 18) and chance.expected == pytest.approx(17.35)
+    assert not chance.another_result
+    assert seed_diff.verdict(diffs(60, 347), 0.95).another_result
+    assert seed_diff.verdict(diffs(3, 5), 0.95).another_result  # 3 of 5: above the 99th percentile (2)

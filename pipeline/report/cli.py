@@ -285,7 +285,7 @@ def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."
 
 def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params: Path, console: Console) -> None:
     from pipeline.params import get, load_params
-    from pipeline.report.seed_diff import seed_diffs
+    from pipeline.report.seed_diff import seed_diffs, verdict
 
     p = load_params(params)
     confidence = float(get(p, "report.confidence", str(params)))
@@ -295,14 +295,15 @@ def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params
                       title_justify="left")
     for column in ("group", "method", "buffer", "metric", "seeds", "mean Δ", "interval", "verdict"):
         table.add_column(column)
-    beyond = 0
     for d in sorted(diffs, key=lambda d: (d.group, d.method, d.buffer, d.metric)):
-        beyond += d.beyond_noise
         table.add_row(d.group, LABELS.get(d.method, d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
                       f"±{d.half:.3f}" if d.n >= 2 else "–",
                       "[red]beyond seed noise[/]" if d.beyond_noise else "within seed noise")
     if diffs:
         console.print(table)
-    console.print(f"{beyond} of {len(diffs)} changed per-seed summaries beyond seed noise: "
-                  + ("another result" if beyond else "consistent with another machine or library build"),
+    v = verdict(diffs, confidence)
+    console.print(f"{v.beyond} of {v.changed} changed per-seed summaries beyond seed noise; chance alone gives "
+                  f"{v.expected:.1f} on average, up to {v.limit} (99th percentile): "
+                  + ("more than chance: another result" if v.another_result
+                     else "no more than chance: within seed noise, as another machine or library build gives"),
                   highlight=False)

@@ -5,7 +5,13 @@ the workspace), the per-seed group summaries are paired by seed, and for each (g
 metric) the paired t interval of (new − old) over the shared seeds is computed at the tables'
 confidence (params ``report.confidence``), as the tables' † test does. A difference whose interval
 holds 0 is "within seed noise" (another machine, another library build), one whose interval excludes
-0 is "beyond seed noise" (another result).
+0 is "beyond seed noise".
+
+Hundreds of summaries are compared at once, so even a reproduction that differs only by chance has
+about (1 − confidence) of them beyond seed noise. :func:`verdict` therefore compares the count with
+the binomial distribution of that count under no real change (its 99th percentile); the summaries
+are correlated (groups are prefixes of one run, FDE and MR come from the same predictions), so this
+is a guide, not an exact test.
 """
 from __future__ import annotations
 
@@ -54,6 +60,28 @@ def _runs_at(rev: str | None, runs_dir: str) -> dict[tuple[str, int, int], dict]
             text = subprocess.run(["git", "show", f"{rev}:{name}"], capture_output=True, text=True, check=True).stdout
             out[(m["method"], int(m["buffer"]), int(m["seed"]))] = json.loads(text)
     return out
+
+
+@dataclass(frozen=True)
+class Verdict:
+    changed: int  #: summaries whose value changed
+    beyond: int  #: of which beyond seed noise
+    expected: float  #: expected count beyond seed noise under no real change
+    limit: int  #: 99th percentile of that count
+
+    @property
+    def another_result(self) -> bool:
+        return self.beyond > self.limit
+
+
+def verdict(diffs: list[SeedDiff], confidence: float) -> Verdict:
+    """How many changed summaries are beyond seed noise, against what chance alone gives."""
+    from scipy import stats
+
+    changed = [d for d in diffs if d.mean != 0.0 and d.n >= 2]
+    p = 1.0 - confidence
+    limit = int(stats.binom.ppf(0.99, len(changed), p)) if changed else 0
+    return Verdict(len(changed), sum(d.beyond_noise for d in changed), len(changed) * p, limit)
 
 
 def seed_diffs(old_rev: str | None, new_rev: str | None, runs_dir: str, confidence: float) -> list[SeedDiff]:
