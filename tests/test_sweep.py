@@ -178,7 +178,9 @@ def test_a_worker_killed_mid_run_loses_nothing(sequential: Path, cluster: Cluste
     log = (run_dir / "sweep.log").read_text()
     assert log.count("$ python -m pipeline.stages.train") == 2 and "resuming from checkpoint.pt" in log, log
     assert _metrics(repo, run) == _metrics(sequential, run)
-    assert _stale(repo) == {"aggregate"}
+    # the resumed run is byte-identical to the sequential one, and its timing.json is outside DVC's view
+    # (.dvcignore): aggregate's hash of runs/ is unchanged, nothing is stale
+    assert _stale(repo) == set()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -207,7 +209,8 @@ def test_a_run_with_an_impossible_param_fails_alone(sequential: Path) -> None:
         assert name in flat, out
     assert "runs/er/bs8/seed0/sweep.log" in flat, out
     assert "error: params.yaml: methods.er.replay_batch" in flat, out  # the stage's own message, named
-    assert _stale(repo) == {"train-extra@er-0", "train-extra@er-1", "aggregate"}
+    # der's rerun is byte-identical (aggregate's runs/ unchanged); the failed runs kept their outputs
+    assert _stale(repo) == {"train-extra@er-0", "train-extra@er-1"}
     assert _metrics(repo, "der/bs8/seed0") == _metrics(sequential, "der/bs8/seed0")
 
 
@@ -248,7 +251,7 @@ def test_a_killed_driver_rerun_picks_up_where_it_was(sequential: Path, cluster: 
     assert "resuming from checkpoint.pt" in (run_dir / "sweep.log").read_text()
     for name in (run, "er/bs8/seed1"):
         assert _metrics(repo, name) == _metrics(sequential, name), name
-    assert _stale(repo) == {"aggregate"}
+    assert _stale(repo) == set()  # both runs byte-identical to the sequential ones: aggregate up to date
 
 
 def test_the_live_view_counts_runs_tasks_and_an_eta(tmp_path: Path) -> None:
