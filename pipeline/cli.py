@@ -46,11 +46,15 @@ def verify(targets: list[str] = typer.Argument(None, help="dvc repro targets (de
            keep: bool = typer.Option(False, "--keep", help="Keep the temporary clone.")) -> None:
     from rich.table import Table
 
-    from pipeline.verify import DEFAULT_TARGETS, verify as run_verify
+    from pipeline.verify import DEFAULT_TARGETS, VerifyError, verify as run_verify
 
     console = Console()
-    commit, checks = run_verify(Path("."), tuple(targets or DEFAULT_TARGETS), keep=keep,
-                                echo=lambda s: console.print(s, highlight=False))
+    try:
+        commit, checks = run_verify(Path("."), tuple(targets or DEFAULT_TARGETS), keep=keep,
+                                    echo=lambda s: console.print(s, highlight=False))
+    except VerifyError as exc:  # as the sweep's SweepError: one message, no traceback
+        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
     table = Table(title=f"outputs reproduced from {commit[:12]} against its dvc.lock")
     for column in ("stage", "output", "committed md5", "reproduced md5", ""):
         table.add_column(column)

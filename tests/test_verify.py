@@ -52,3 +52,10 @@ def test_a_deterministic_stage_matches_and_a_noisy_one_is_reported(repo: Path) -
 def test_a_failing_reproduction_is_a_clear_error(repo: Path) -> None:
     with pytest.raises(VerifyError, match="dvc repro no-such-stage failed in the clone"):
         verify(repo, ("no-such-stage",), echo=lambda s: None)
+
+
+def test_the_command_reports_a_failed_reproduction_in_one_message(repo: Path) -> None:
+    proc = subprocess.run(["h2c-stage", "verify", "no-such-stage"], cwd=repo, capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    out = proc.stdout + proc.stderr
+    assert "error: dvc repro no-such-stage failed in the clone" in out and "Traceback" not in out, out
