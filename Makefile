@@ -1,14 +1,22 @@
 # Quick start:  make repro   (set up .venv, run the whole pipeline: the runs in parallel, then dvc repro)
 #               make test    (set up .venv, run the test suite)
+# PYTHON=python3.12 make ... picks the interpreter (3.11, 3.12 or 3.13; default: python3).
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup repro test bench
+.PHONY: setup repro test bench test-pythons check-python
 
 setup: $(STAMP)
 
-$(STAMP): requirements.lock pyproject.toml
+# before anything is created: an interpreter outside 3.11-3.13 is named with what to do
+check-python:
+	@$(PYTHON) -c 'import sys; v = sys.version_info[:2]; sys.exit(0 if (3, 11) <= v < (3, 14) else \
+	"$(PYTHON) is Python %d.%d; this project needs 3.11, 3.12 or 3.13 (lanelet2 1.2.3 has wheels for no other): " \
+	"run make with PYTHON=python3.12 (or another of them)" % v)' 2>&1 || { command -v $(PYTHON) >/dev/null || \
+	echo "$(PYTHON): not found; run make with PYTHON= a Python 3.11, 3.12 or 3.13"; exit 1; } >&2
+
+$(STAMP): requirements.lock pyproject.toml | check-python
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r requirements.lock
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
@@ -21,6 +29,11 @@ repro: $(STAMP)
 
 test: $(STAMP)
 	. $(VENV)/bin/activate && python -m pytest
+
+# the test suite on every Python 3.11-3.13 found (PATH, then pyenv), each in a fresh clone of HEAD; for a
+# maintainer before a release (CI tests 3.11 only: its time limit)
+test-pythons:
+	bash .ci/test-pythons
 
 bench: $(STAMP)
 	. $(VENV)/bin/activate && python benchmarks/bench_preprocess.py --profile default && python benchmarks/bench_learners.py
