@@ -16,16 +16,27 @@ check-python:
 	"run make with PYTHON=python3.12 (or another of them)" % v)' 2>&1 || { command -v $(PYTHON) >/dev/null || \
 	echo "$(PYTHON): not found; run make with PYTHON= a Python 3.11, 3.12 or 3.13"; exit 1; } >&2
 
+# TORCH_INDEX=https://download.pytorch.org/whl/cpu: torch==2.13.0's CPU build from PyTorch's own index, and none
+# of the lock's CUDA packages (which pip otherwise installs on 3.12/3.13, Linux x86_64, for PyPI's CUDA build)
+PIP := $(VENV)/bin/pip install --quiet --disable-pip-version-check
 $(STAMP): requirements.lock pyproject.toml | check-python
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r requirements.lock
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+ifdef TORCH_INDEX
+	$(PIP) torch==2.13.0 --index-url $(TORCH_INDEX) --extra-index-url https://pypi.org/simple
+	grep -vE '^(nvidia-|cuda-|triton==)' requirements.lock > $(VENV)/requirements-cpu.lock
+	$(PIP) -r $(VENV)/requirements-cpu.lock
+else
+	$(PIP) -r requirements.lock
+endif
+	$(PIP) --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 # the stale training runs at once on Dask (WORKERS local processes, default: the cores; or SWEEP_ARGS=--address
-# tcp://HOST:PORT of a cluster), each recorded in dvc.lock; then `dvc repro` does the rest (aggregate, reports/)
+# tcp://HOST:PORT of a cluster), each recorded in dvc.lock; then `dvc repro` does the rest (aggregate, reports/);
+# then README.md's generated blocks (results, profiles) from the new reports/
 repro: $(STAMP)
-	. $(VENV)/bin/activate && h2c-stage sweep $(if $(WORKERS),--workers $(WORKERS)) $(SWEEP_ARGS) && dvc repro
+	. $(VENV)/bin/activate && h2c-stage sweep $(if $(WORKERS),--workers $(WORKERS)) $(SWEEP_ARGS) && dvc repro && \
+	h2c-report readme
 
 test: $(STAMP)
 	. $(VENV)/bin/activate && python -m pytest

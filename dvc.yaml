@@ -22,7 +22,7 @@ stages:
         - ${simulate.out_dir}/val/${item}_val.csv
 
   tracks:
-    # One figure per scenario: the training tracks over the map, coloured by speed (reports/tracks/).
+    # Fig. 5, the scenarios: one figure per scenario, the training tracks over the map, coloured by speed (reports/tracks/).
     foreach: ${scenarios}
     do:
       cmd: python -m pipeline.stages.tracks --scenario ${item}
@@ -94,7 +94,7 @@ stages:
       - ${train.runs_dir}/reference/metrics.json:
           cache: false
 
-  # Replay methods at every buffer size (Tables II-IV, Figs. 5, 7, 8).
+  # Replay methods at every buffer size (Tables II-IV, Figs. 6, 8, 9).
   train:
     matrix:
       method: ${sweep.methods}
@@ -226,19 +226,19 @@ stages:
 
 # `dvc plots show` / `dvc plots diff`: tidy CSVs of reports/plots (one column per method).
 plots:
-  - Per-task FDE after all tasks (m, mean over seeds; Fig. 7):
+  - Per-task FDE after all tasks (m, mean over seeds; Fig. 8):
       template: linear
       x: task_index
       y:
         reports/plots/per_task_fde.csv: ${sweep.methods}
         reports/plots/per_task_fde_baselines.csv: [vanilla, joint, cv]
-  - Per-task MR after all tasks (%, mean over seeds; Fig. 7):
+  - Per-task MR after all tasks (%, mean over seeds; Fig. 8):
       template: linear
       x: task_index
       y:
         reports/plots/per_task_mr.csv: ${sweep.methods}
         reports/plots/per_task_mr_baselines.csv: [vanilla, joint, cv]
-  - Group IV MR-BWT by buffer size (%, mean over seeds; Fig. 8):
+  - Group IV MR-BWT by buffer size (%, mean over seeds; Fig. 9):
       template: linear
       x: buffer_size
       y:

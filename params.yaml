@@ -55,7 +55,7 @@ train:
   epochs_per_task: 1
   device: auto              # auto (CUDA when available) | cpu | cuda[:i]
   eval_batch_size: 64
-  snapshots: [1, 4, 8]      # keep the model weights after these many tasks (the case-study figure, Fig. 6)
+  snapshots: [1, 2, 3, 4, 5, 8] # keep the model weights after these many tasks (the case study, Fig. 7)
   threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
 
 methods:
@@ -77,9 +77,9 @@ methods:
 sweep:
   # Which runs the reports need; dvc.yaml makes one train stage per combination.
   seeds: [0, 1, 2]          # the paper reports mean/std over 10 runs
-  main_buffer: 200          # Tables II-III, Figs. 5-7 (total memory; H2C: |M_sp| = |M_cp| = half)
-  methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 8)
-  buffer_sizes: [100, 200, 400]           # Table IV / Fig. 8; must include main_buffer
+  main_buffer: 200          # Tables II-III, Figs. 6-8 (total memory; H2C: |M_sp| = |M_cp| = half)
+  methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 9)
+  buffer_sizes: [100, 200, 400]           # Table IV / Fig. 9; must include main_buffer
   extra_methods: [er]       # extra table rows (below a rule), at main_buffer; paper profile: er, derpp, h2c_sp_only, h2c_cp_only
   # vanilla and joint (no memory) run once per seed; their run directory is bs0.
 
@@ -94,8 +94,9 @@ model:
 report:
   confidence: 0.95          # paired t interval over seeds: the best of a column is marked beyond seed noise when
                             # the interval of (runner-up - best) excludes 0
-  case_study:               # Fig. 6: one test case of this task, after learning 1, 4 and 8 tasks (train.snapshots)
-    task: MA
+  case_study:               # Fig. 7: one test case of each of these tasks, as the paper (T1 and T2) ...
+    tasks: [MA, FT]
+    after: [1, 2, 3, 4, 5]  # ... after learning each of Group I's tasks (each must be in train.snapshots)
     min_travel: 15.0        # the first test case (val file order) whose target travels at least this far (m) in 3 s
     methods: [vanilla, h2c] # at sweep.main_buffer (vanilla: no memory), seed sweep.seeds[0]
 

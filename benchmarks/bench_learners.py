@@ -15,6 +15,7 @@ GSS <= 2.2, H2C <= 3.0, scoring <= 1.8 (issue 14).
 
     python benchmarks/bench_learners.py                       # CPU, 1 thread
     python benchmarks/bench_learners.py --device cuda --steps 200
+    python benchmarks/bench_learners.py --methods vanilla --raster-resolution 1.0   # the paper profile's raster
 """
 from __future__ import annotations
 
@@ -81,6 +82,8 @@ def main(
     steps: int = typer.Option(40, "--steps", help="Timed rounds (one step of every method each)."),
     warmup: int = typer.Option(5, "--warmup", help="Untimed rounds after the buffers are full."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda | auto."),
+    raster_resolution: float = typer.Option(0.0, "--raster-resolution", help="m/pixel (default: params "
+                                            "preprocess.raster_resolution); 1.0 gives the paper profile's step cost."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (2 on a busy 2-core machine: OpenMP spin-waits dominate)."),
 ) -> None:
     """Print the table of median step times and ratios to Vanilla."""
@@ -89,7 +92,7 @@ def main(
     cfg = _Train(**{k: get(p, f'train.{k}') for k in ('lr', 'batch_size')},
                  **{k: get(p, f'methods.h2c.{k}') for k in ('alpha', 'beta', 'replay_batch', 'compare')})
     model_cfg = ModelConfig.from_params(p) if "model" in p else ModelConfig()
-    shape = patch_shape(float(get(p, "preprocess.raster_resolution")))
+    shape = patch_shape(raster_resolution or float(get(p, "preprocess.raster_resolution")))
     agents = int(get(p, "preprocess.max_agents"))
     dev = resolve_device(device)
     names = ["vanilla", *[m for m in methods.split(",") if m and m != "vanilla"]]

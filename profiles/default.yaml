@@ -1,6 +1,6 @@
-# The default profile (a fresh clone's `dvc repro`, about 40 minutes on a 2-core CPU): `h2c-stage profile default`.
+# The default profile (a fresh clone's `make repro`; its measured time: README, "Quick start"): `h2c-stage profile default`.
 simulate:
-  profile: default               # 640 training samples and 120 validation cases per task
+  profile: default               # params.yaml simulate.profiles.default: training samples and test cases per task
 preprocess:
   raster_resolution: 2.0         # 23 x 44 pixels: ~2.3x cheaper steps than 1 m
 sweep:

@@ -48,7 +48,7 @@ def test_repro_makes_every_report(repo: Path) -> None:
     reports = repo / "reports"
     for name in ("README.md", "metrics.json", "runs.csv", "sweep.json"):
         assert (reports / name).is_file(), name
-    for name in ("fig5_R_matrices.png", "fig6_case_study.png", "fig7_per_task.png", "fig8_bwt_by_buffer.png",
+    for name in ("fig6_R_matrices.png", "fig7_case_study.png", "fig8_per_task.png", "fig9_bwt_by_buffer.png",
                  "buffer_composition.png"):
         assert (reports / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     metrics = json.loads((reports / "metrics.json").read_text())
@@ -57,7 +57,10 @@ def test_repro_makes_every_report(repo: Path) -> None:
     assert metrics["groups"]["IV"]["der"]["fde_avg"]["n"] == 2
     assert set(metrics["buffer_sizes"]["der"]) == {"bs8", "bs16"}
     readme = (reports / "README.md").read_text()
-    assert "Table II" in readme and "Table IV" in readme and "figures/fig6_case_study.png" in readme
+    assert "Table I:" in readme and "Table II" in readme and "Table IV" in readme
+    assert "figures/fig7_case_study.png" in readme and "## What the numbers show" in readme
+    assert "tracks/DR_USA_Intersection_MA.png" in readme  # Fig. 5
+    assert (reports / "memory.csv").read_text().startswith("method,buffer,seed,after,task,slots")
     assert "not the paper's numbers" in readme
     # the run metrics are committed (DVC metrics, cache: false), the checkpoints are not
     tracked = _run(["git", "ls-files", "runs"], repo).stdout.split()

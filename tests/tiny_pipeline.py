@@ -22,10 +22,10 @@ def tiny_params(params: dict[str, Any]) -> dict[str, Any]:
     params["simulate"]["profiles"] = {"tiny": {"train_samples": dict.fromkeys(shorts, 24),
                                                "val_cases": dict.fromkeys(shorts, 5)}}
     params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
-    params["train"]["snapshots"] = [1, 8]
+    params["train"]["snapshots"] = [1, 2, 8]  # Joint trains rows 5-8 only: it keeps T8
     params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
                        "extra_methods": ["er"]}
-    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0}
+    params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0, "after": [1, 2]}
     return params
 
 

@@ -3,10 +3,11 @@
 Every output is written atomically. ``reports/metrics.json`` (DVC metrics) is small nested JSON:
 ``groups.<group>.<method>.<metric>.{mean, std, n}`` for the table rows (methods at the main
 buffer size, Vanilla/Joint without memory, references ``cv``/``ctra``) and
-``buffer_sizes.<method>.bs<size>.<metric>.{mean, std, n}`` for Group IV's BWT (Table IV, Fig. 8),
+``buffer_sizes.<method>.bs<size>.<metric>.{mean, std, n}`` for Group IV's BWT (Table IV, Fig. 9),
 so that ``dvc metrics diff`` reads ``groups.IV.h2c.fde_bwt.mean``. FDE in m, MR in %.
 ``reports/runs.csv`` holds the per-seed values behind them (the input of ``h2c-report tables``),
-``reports/sweep.json`` the sweep and data counts they came from.
+``reports/memory.csv`` the memory composition of every run, ``reports/sweep.json`` the sweep and the
+data counts per task (Table I) they came from.
 """
 from __future__ import annotations
 
@@ -25,10 +26,12 @@ from pipeline.data.frames import world_to_local
 from pipeline.data.loader import load_samples
 from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path, write_json
-from pipeline.params import ParamsError, get
+from pipeline.params import ParamsError, check_keys, get
 from pipeline.report import figures
-from pipeline.report.results import METRICS, Results, RunKey
-from pipeline.report.tables import Cell, buffer_table, group_table, summarise, to_markdown
+from pipeline.report.results import LABELS, MEMORY_FILE, METRICS, Results, RunKey
+from pipeline.report.claims import claims
+from pipeline.report.tables import Cell, buffer_table, data_table, group_table, summarise, to_markdown
+from pipeline.report.tracks import figure_title as tracks_title
 from pipeline.tasks import GROUPS, TASKS, Task
 from pipeline.train.metrics import fde
 from pipeline.train.model import HeatmapPredictor, ModelConfig, decode_endpoints
@@ -108,7 +111,7 @@ def write_plots(results: Results, out: Path) -> None:
     _write_csv(out / "memory_t1_slots.csv", ["after_task", "after", *sweep.methods], rows)
 
 
-# -- Fig. 6 -----------------------------------------------------------------------------------------
+# -- Fig. 7 -----------------------------------------------------------------------------------------
 def _lanes_local(maps_dir: Path, task: Task, origin_xy: np.ndarray, origin_psi: float) -> list[np.ndarray]:
     lmap = load_scenario_map(maps_dir, task.scenario)
     lines, seen = [], set()
@@ -124,68 +127,117 @@ def _lanes_local(maps_dir: Path, task: Task, origin_xy: np.ndarray, origin_psi: 
     return lines
 
 
-def write_case_study(params: dict[str, Any], results: Results, path: Path) -> None:
-    sweep = results.sweep
+def _case_study_params(params: dict[str, Any]) -> tuple[list[Task], list[int], float, list[str]]:
+    """``report.case_study``: its tasks, the snapshots to show (each in ``train.snapshots``), min travel, methods."""
     cs = get(params, "report.case_study")
-    task = next((t for t in TASKS if t.short == cs["task"]), None)
-    if task is None:
-        raise ParamsError(f"params.yaml: report.case_study.task {cs['task']!r} is not one of {', '.join(SHORTS)}")
-    after = [k for k in get(params, "train.snapshots") if 1 <= k <= len(TASKS)]
-    if not after:
-        raise ParamsError("params.yaml: train.snapshots is empty; the case study (report.case_study) needs at least one")
-    samples = load_samples(Path(get(params, "data.samples_dir")) / "val" / f"{task.scenario}.parquet")
-    travel = float(cs["min_travel"])
+    check_keys(cs, ("tasks", "after", "min_travel", "methods"), "report.case_study")
+    by_short = {t.short: t for t in TASKS}
+    tasks = []
+    for short in get(params, "report.case_study.tasks") or ():
+        if short not in by_short:
+            raise ParamsError(f"params.yaml: report.case_study.tasks: {short!r} is not one of {', '.join(SHORTS)}")
+        tasks.append(by_short[short])
+    if not tasks:
+        raise ParamsError("params.yaml: report.case_study.tasks is empty; name at least one task (e.g. [MA, FT])")
+    after = list(get(params, "report.case_study.after") or ())
+    kept = set(get(params, "train.snapshots") or ())
+    bad = [k for k in after if k not in kept]
+    if not after or bad:
+        raise ParamsError(
+            f"params.yaml: report.case_study.after {after!r}: each must be one of train.snapshots "
+            f"{sorted(kept)!r} (the runs keep the weights after those tasks only)"
+        )
+    methods = get(params, "report.case_study.methods")
+    if not methods or any(m not in LABELS for m in methods):
+        raise ParamsError(f"params.yaml: report.case_study.methods {methods!r}: expected run methods such as "
+                          "[vanilla, h2c]")
+    return tasks, after, float(get(params, "report.case_study.min_travel")), list(methods)
+
+
+def _case(samples_dir: Path, task: Task, travel: float) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The first test case of ``task`` (val file order) whose target travels at least ``travel`` m in 3 s."""
+    samples = load_samples(samples_dir / "val" / f"{task.scenario}.parquet")
     moved = np.flatnonzero(np.linalg.norm(samples.tensors["target"].numpy(), axis=1) >= travel)
     if moved.size == 0:
         raise ParamsError(
             f"params.yaml: report.case_study.min_travel {travel} m: no test case of {task.short} travels that far in 3 s"
         )
     row = int(moved[0])
-    case = {k: v[row : row + 1] for k, v in samples.tensors.items()}
-    meta = samples.meta.row(row, named=True)
+    return {k: v[row : row + 1] for k, v in samples.tensors.items()}, samples.meta.row(row, named=True)
+
+
+def write_case_study(params: dict[str, Any], results: Results, path: Path) -> None:
+    """Fig. 7: each case of ``report.case_study.tasks`` predicted by each method after each of ``after`` tasks
+    (the runs' snapshots; seed ``sweep.seeds[0]``, buffer ``sweep.main_buffer``)."""
+    sweep = results.sweep
+    tasks, after, travel, methods = _case_study_params(params)
     model_cfg = ModelConfig.from_params(params)
     seed = sweep.seeds[0]
-    panels = []
-    for method in cs["methods"]:
-        key = RunKey(method, sweep.buffer_of(method), seed)
-        row_panels = []
-        for k in after:
-            snap = sweep.run_dir(key) / SNAPSHOT_DIR / f"model_T{k}.pt"
-            if not snap.is_file():
-                raise ParamsError(
-                    f"{snap}: missing model snapshot ({key.describe()}, after {k} tasks); train.snapshots must list {k} "
-                    f"and the run must be made with it: `dvc repro {key.stage}`"
-                )
-            model = HeatmapPredictor(model_cfg, case["raster"].shape[1])
-            model.load_state_dict(torch.load(snap, map_location="cpu", weights_only=True))
-            model.eval()
-            with torch.no_grad():
-                logits = model(case)
-            ends = decode_endpoints(logits)
-            row_panels.append({
-                "heatmap": torch.sigmoid(logits[0]).numpy(), "endpoints": ends[0].numpy(),
-                "fde": float(fde(ends, case["target"])[0]), "agents": case["agents"][0].numpy(),
-                "valid": case["agents_valid"][0].numpy(), "future": case["future"][0].numpy(),
-            })
-        panels.append(row_panels)
-    lanes = _lanes_local(Path(get(params, "data.maps_dir")), task, np.array([meta["origin_x"], meta["origin_y"]]),
-                         float(meta["origin_psi"]))
-    title = (f"Fig. 6: case {meta['case_id']} (track {meta['track_id']}) of T{task.index + 1} {task.short}, seed {seed}; "
-             "red: predicted heatmap, x: endpoints, green: ground truth")
-    figures.case_study(panels, cs["methods"], after, lanes, title, path)
+    models: dict[tuple[str, int], HeatmapPredictor] = {}
+    cases = []
+    for task in tasks:
+        case, meta = _case(Path(get(params, "data.samples_dir")), task, travel)
+        panels = []
+        for method in methods:
+            key = RunKey(method, sweep.buffer_of(method), seed)
+            row_panels = []
+            for k in after:
+                if (method, k) not in models:
+                    snap = sweep.run_dir(key) / SNAPSHOT_DIR / f"model_T{k}.pt"
+                    if not snap.is_file():
+                        raise ParamsError(
+                            f"{snap}: missing model snapshot ({key.describe()}, after {k} tasks); train.snapshots must "
+                            f"list {k} and the run must be made with it: `dvc repro {key.stage}`"
+                        )
+                    model = HeatmapPredictor(model_cfg, case["raster"].shape[1])
+                    model.load_state_dict(torch.load(snap, map_location="cpu", weights_only=True))
+                    models[(method, k)] = model.eval()
+                with torch.no_grad():
+                    logits = models[(method, k)](case)
+                ends = decode_endpoints(logits)
+                row_panels.append({"heatmap": torch.sigmoid(logits[0]).numpy(), "endpoints": ends[0].numpy(),
+                                   "fde": float(fde(ends, case["target"])[0])})
+            panels.append(row_panels)
+        lanes = _lanes_local(Path(get(params, "data.maps_dir")), task, np.array([meta["origin_x"], meta["origin_y"]]),
+                             float(meta["origin_psi"]))
+        cases.append({"label": f"case {meta['case_id']} (track {meta['track_id']}) of T{task.index + 1} {task.short}",
+                      "task": task.index, "lanes": lanes, "agents": case["agents"][0].numpy(),
+                      "valid": case["agents_valid"][0].numpy(), "future": case["future"][0].numpy(),
+                      "panels": panels})
+    title = figures.figure_title(
+        "case_study", f"test cases after successive tasks (seed {seed}, buffer {sweep.main_buffer}; target frame)\n"
+                      "red: predicted heatmap, each panel scaled to its own peak (cells under 2 % of it blank)")
+    figures.case_study(cases, methods, after, title, path)
 
 
 def write_figures(params: dict[str, Any], results: Results, fig_dir: Path) -> None:
-    """Figs. 5-8 and the memory composition into ``fig_dir``."""
-    figures.r_matrices(results, fig_dir / "fig5_R_matrices.png")
-    figures.per_task(results, fig_dir / "fig7_per_task.png")
-    figures.bwt_by_buffer(results, fig_dir / "fig8_bwt_by_buffer.png")
+    """Figs. 6-9 (Fig. 5 is the tracks stage's) and the memory composition into ``fig_dir``."""
+    figures.r_matrices(results, fig_dir / figures.figure_file("R_matrices"))
+    figures.per_task(results, fig_dir / figures.figure_file("per_task"))
+    figures.bwt_by_buffer(results, fig_dir / figures.figure_file("bwt_by_buffer"))
     figures.buffer_composition(results, fig_dir / "buffer_composition.png")
-    write_case_study(params, results, fig_dir / "fig6_case_study.png")
+    write_case_study(params, results, fig_dir / figures.figure_file("case_study"))
 
 
 # -- README -----------------------------------------------------------------------------------------
-def readme(results: Results, params: dict[str, Any], train_samples: int, confidence: float) -> str:
+def data_counts(results: Results) -> dict[str, dict[str, int]]:
+    """Per task: training samples (``<runs_dir>/reference/metrics.json``) and test cases (the CV predictor's ``n``)."""
+    cv = results.reference.get("cv", {})
+    return {t.short: {"train_samples": int(results.train_samples.get(t.short, 0)),
+                      "test_cases": int(cv.get(t.short, {}).get("n", 0))} for t in TASKS}
+
+
+def _tracks_grid() -> list[str]:
+    """Fig. 5 (the tracks stage's per-scenario PNGs, ``reports/tracks/``) as a two-column markdown table."""
+    cells = [f"![{tracks_title(t.scenario)}](tracks/{t.scenario}.png)" for t in TASKS]
+    rows = ["| | |", "|---|---|"]
+    for i in range(0, len(cells), 2):
+        rows.append("| " + " | ".join(cells[i:i + 2] + [""] * (2 - len(cells[i:i + 2]))) + " |")
+    return rows
+
+
+def readme(results: Results, params: dict[str, Any], train_samples: int, confidence: float,
+           paper: dict[str, Any] | None = None) -> str:
     sweep = results.sweep
     sim = params.get("simulate", {})
     raw_root = get(params, "data.raw_root")
@@ -211,36 +263,45 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
             "Run `h2c-report paper` to see the paper's tables beside them.",
             "",
         ]
+    parts.append(to_markdown(data_table(data_counts(results), paper)))
     for key in ("II", "III"):
         parts.append(to_markdown(group_table(key, results.values, sweep, confidence)))
     parts.append(to_markdown(buffer_table(results.values, sweep, confidence, train_samples)))
     parts += [
+        "## What the numbers show",
+        "",
+        f"Generated from `runs.csv` and `memory.csv`: every comparison is paired by seed, at {confidence:.0%}, as the "
+        "tables' †; \"within seed noise\": the interval holds 0.",
+        "",
+        *claims(results.values, sweep, confidence, results.composition, paper),
+        "",
         "## Figures",
         "",
-        "![Fig. 5](figures/fig5_R_matrices.png)",
+        f"**Fig. 5: the scenarios** (stage `tracks`): the training tracks over each map, coloured by speed.",
         "",
-        "![Fig. 7](figures/fig7_per_task.png)",
-        "",
-        "![Fig. 8](figures/fig8_bwt_by_buffer.png)",
-        "",
-        "![Fig. 6](figures/fig6_case_study.png)",
-        "",
-        "![Memory composition](figures/buffer_composition.png)",
+        *_tracks_grid(),
         "",
     ]
+    for name in ("R_matrices", "case_study", "per_task", "bwt_by_buffer"):
+        parts += [f"![Fig. {figures.FIGURES[name]}](figures/{figures.figure_file(name)})", ""]
+    parts += ["![Memory composition](figures/buffer_composition.png)", ""]
     return "\n".join(parts)
 
 
-def aggregate(params: dict[str, Any], results: Results, train_samples: int, out: Path = REPORTS) -> None:
-    """Write every file of ``reports/`` (see the module docstring)."""
+def aggregate(params: dict[str, Any], results: Results, train_samples: int, out: Path = REPORTS,
+              paper: dict[str, Any] | None = None) -> None:
+    """Write every file of ``reports/`` (see the module docstring); ``paper``: data/paper_results.json."""
     confidence = float(get(params, "report.confidence"))
     if not 0.0 < confidence < 1.0 or math.isnan(confidence):
         raise ParamsError(f"params.yaml: report.confidence must be in (0, 1), got {confidence!r}")
     write_json(out / "metrics.json", metrics_json(results))
-    write_json(out / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": confidence})
+    write_json(out / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": confidence,
+                                    "data": data_counts(results)})
     with atomic_path(out / "runs.csv") as tmp:
         results.values.sort("method", "buffer", "seed", "group", "metric").write_csv(tmp)
+    with atomic_path(out / MEMORY_FILE) as tmp:
+        results.composition.write_csv(tmp)  # runs in the sweep's order, tasks in stream order
     write_plots(results, out / "plots")
     write_figures(params, results, out / "figures")
     with atomic_path(out / "README.md") as tmp:
-        tmp.write_text(readme(results, params, train_samples, confidence))
+        tmp.write_text(readme(results, params, train_samples, confidence, paper))

@@ -19,14 +19,17 @@ from rich.table import Table as RichTable
 
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path
-from pipeline.report.results import LABELS, Sweep
+from pipeline.report.claims import HEADLINE_FDE, HEADLINE_MR, headline, paper_headline
+from pipeline.report.results import LABELS, MEMORY_FILE, PAPER_FILE, Sweep, load_paper
 from pipeline.report.tables import (
     GROUP_TABLES,
     Cell,
     Row,
     Table,
     buffer_table,
+    data_table,
     group_table,
+    mark_best,
     to_csv,
     to_latex,
     to_markdown,
@@ -35,7 +38,6 @@ from pipeline.report.tables import (
 from pipeline.tasks import GROUPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Tables and figures of the H2C reproduction.")
-PAPER_FILE = Path("data/paper_results.json")
 #: The paper's method names -> this project's.
 PAPER_METHODS = {"Vanilla": "vanilla", "A-GEM": "agem", "DER": "der", "GSS": "gss", "H2C": "h2c", "Joint": "joint"}
 
@@ -80,9 +82,11 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
 
 
 def _tables(values: pl.DataFrame, sweep: Sweep, meta: dict[str, Any], groups: list[str],
-            metrics: list[str]) -> list[Table]:
+            metrics: list[str], data: bool = False, paper: dict[str, Any] | None = None) -> list[Table]:
+    """Tables II-IV of ``groups`` and ``metrics``; with ``data``, Table I first (the paper's columns from ``paper``)."""
     confidence = float(meta.get("confidence", 0.95))
-    out = [group_table(key, values, sweep, confidence, tuple(groups)) for key, (fam, _) in GROUP_TABLES.items()
+    out = [data_table(meta["data"], paper)] if data and isinstance(meta.get("data"), dict) else []
+    out += [group_table(key, values, sweep, confidence, tuple(groups)) for key, (fam, _) in GROUP_TABLES.items()
            if fam in metrics]
     if "IV" in groups:
         for metric in metrics:
@@ -133,10 +137,19 @@ def tables(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opt
     """Tables II (FDE), III (MR) per group and IV (Group IV BWT by buffer size): mean ± std over seeds."""
     values, sweep, meta = _load(reports)
     metrics = [m.value for m in metric] if metric else ["fde", "mr"]
-    _emit(_tables(values, sweep, meta, _check_groups(group), metrics), fmt, out, Console(stderr=out is None and fmt is not Format.rich))
+    paper = load_paper(PAPER_FILE) if PAPER_FILE.is_file() else None
+    every = group is None and metric is None  # Table I with the full set only
+    _emit(_tables(values, sweep, meta, _check_groups(group), metrics, every, paper), fmt, out,
+          Console(stderr=out is None and fmt is not Format.rich))
+
+
+#: The paper's rows among which its best cell per column is bold, as in the paper (Joint is the upper bound).
+PAPER_CANDIDATES = {"vanilla", "agem", "der", "gss", "h2c"}
 
 
 def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) -> list[Table]:
+    """The paper's Tables II-IV, its best value per column among the continual learners in bold (no † mark: the
+    paper gives no per-run values to pair)."""
     source = "paper (Lin et al., IEEE T-ITS; 10 runs on INTERACTION)"
     out = []
     for key, (family, title) in GROUP_TABLES.items():
@@ -151,16 +164,42 @@ def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) 
                     v = per_group.get(g, {}).get(f"{family}_{kind}")
                     cells.append(Cell(v["mean"], v["std"], 10) if v else Cell(None, None, 0))
             rows.append(Row(PAPER_METHODS.get(name, name), name, cells))
+        mark_best([rows], PAPER_CANDIDATES, 0.95)
         columns = [f"{g} {family.upper()}-{kind.upper()}" for g in groups for kind in ("avg", "bwt")]
-        out.append(Table(key, f"Table {key}, {source}: {paper['tables'][key]['title']}", "Published values.", columns, [rows]))
+        out.append(Table(key, f"Table {key}, {source}: {paper['tables'][key]['title']}", PAPER_CAPTION, columns,
+                         [rows]))
     if "IV" in groups and "fde" in metrics:
         values = paper["tables"]["IV"]["values"]
         sizes = sorted({int(b) for per in values.values() for b in per})
         rows = [Row(PAPER_METHODS.get(n, n), n, [Cell(per[str(b)]["mean"], per[str(b)]["std"], 10) if str(b) in per
                                                   else Cell(None, None, 0) for b in sizes]) for n, per in values.items()]
-        out.append(Table("IV", f"Table IV, {source}: {paper['tables']['IV']['title']}", "Published values.",
+        mark_best([rows], PAPER_CANDIDATES, 0.95)
+        out.append(Table("IV", f"Table IV, {source}: {paper['tables']['IV']['title']}", PAPER_CAPTION,
                          [str(b) for b in sizes], [rows]))
     return out
+
+
+PAPER_CAPTION = ("Published values (mean ± std over 10 runs). Bold: best per column among the continual learners "
+                 "(not Joint), as the paper marks it.")
+
+
+def _headline_lines(published: dict[str, Any], values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
+    """The paper's two headline numbers: as stated, recomputed from its tables, and on this project's runs."""
+    stated = published.get("headline", {})
+    mr, fde = paper_headline(published)
+    lines = ["The paper's headline numbers (H2C against Vanilla; " + stated.get("note", "") + "):",
+             f"  MR-BWT reduction, mean over Groups I-IV (points): paper states {stated.get(HEADLINE_MR)}, its "
+             f"Table III gives {mr:.2f}"]
+    ours = headline(values, sweep, confidence) if "h2c" in sweep.methods else None
+    if ours:
+        lines[-1] += (f"; this project {ours.mr_points.mean:.2f} ({confidence:.0%} interval over seeds "
+                      f"{ours.mr_points.lo:.2f} to {ours.mr_points.hi:.2f})")
+    lines.append(f"  FDE-BWT reduction, sum over Groups I-IV (m): paper states {stated.get(HEADLINE_FDE)}, its "
+                 f"Table II gives {fde:.2f}")
+    if ours:
+        lines[-1] += (f"; this project {ours.fde_m.mean:.2f} ({confidence:.0%} interval over seeds "
+                      f"{ours.fde_m.lo:.2f} to {ours.fde_m.hi:.2f})")
+    return lines
 
 
 @app.command()
@@ -168,18 +207,17 @@ def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) 
 def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Optional[list[Metric]] = METRIC,
           out: Optional[Path] = OUT, reports: Path = REPORTS,
           paper_file: Path = typer.Option(PAPER_FILE, "--paper-file", help="The paper's published tables.")) -> None:
-    """The paper's published Tables II-IV beside this project's, same layout, each labelled."""
-    if not paper_file.is_file():
-        raise InputError(f"{paper_file}: the paper's tables are missing (they ship with the project)")
-    published = json.loads(paper_file.read_text())
+    """The paper's published Tables I-IV beside this project's, same layout, each labelled; then the paper's
+    headline numbers (as stated, from its tables, on this project's runs)."""
+    published = load_paper(paper_file)
     groups = _check_groups(group)
     metrics = [m.value for m in metric] if metric else ["fde", "mr"]
     values, sweep, meta = _load(reports)
-    ours = _tables(values, sweep, meta, groups, metrics)
+    ours = _tables(values, sweep, meta, groups, metrics, data=True, paper=published)
     for t in ours:
         t.title = "this project: " + t.title
     theirs = _paper_tables(published, groups, metrics)
-    pairs = []
+    pairs = [t for t in ours if t.key == "I"]
     for t in theirs:
         pairs.append(t)
         pairs += [o for o in ours if o.key == t.key and (t.key != "IV" or "FDE" in o.title)]
@@ -187,6 +225,44 @@ def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opti
     if fmt is Format.rich:
         console.print(f"[bold]Source:[/] {published['source']}")
     _emit(pairs, fmt, out, console)
+    if fmt is Format.rich:
+        console.print("\n".join(_headline_lines(published, values, sweep, float(meta.get("confidence", 0.95)))),
+                      highlight=False)
+
+
+@app.command()
+@clean_errors
+def readme(check: bool = typer.Option(False, "--check", help="Only say which generated blocks differ (exit 1 if any)."),
+           path: Path = typer.Option(Path("README.md"), "--readme", help="The README whose blocks to write."),
+           params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
+           reports: Path = REPORTS) -> None:
+    """Rewrite README.md's generated blocks (results, profiles) from reports/, params.yaml and profiles/."""
+    from pipeline.params import load_params
+    from pipeline.report.readme import profiles_block, render, results_block
+
+    if not path.is_file():
+        raise InputError(f"{path}: not found")
+    values, sweep, meta = _load(reports)
+    memory_file = reports / MEMORY_FILE
+    memory = pl.read_csv(memory_file) if memory_file.is_file() else None
+    p = load_params(params)
+    blocks = {"results": results_block(values, sweep, meta, memory, load_paper(PAPER_FILE)),
+              "profiles": profiles_block(Path("."), p, sweep, meta.get("data") or {})}
+    text = path.read_text()
+    new = render(text, blocks, path)
+    console = Console()
+    if check:
+        stale = [name for name, body in blocks.items() if f"readme: {name} -->\n{body}<!-- end" not in text]
+        if stale:
+            console.print(f"{path}: generated block(s) {', '.join(stale)} differ from the numbers; run `h2c-report readme`",
+                          highlight=False)
+            raise typer.Exit(1)
+        console.print(f"{path}: generated blocks up to date", highlight=False)
+        return
+    if new != text:
+        with atomic_path(path) as tmp:
+            tmp.write_text(new)
+    console.print(f"{path}: {', '.join(blocks)} {'rewritten' if new != text else 'already up to date'}", highlight=False)
 
 
 @app.command()

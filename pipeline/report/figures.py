@@ -1,15 +1,18 @@
-"""The paper's figures (matplotlib, PNG) from :class:`pipeline.report.results.Results`.
+"""The paper's figures (matplotlib, PNG) from :class:`pipeline.report.results.Results`, by the paper's numbers.
 
-* Fig. 5 ``fig5_R_matrices.png``: Group I result matrices R_FDE (m) and R_MR (%) of every continual
+* Fig. 5, the scenarios: one PNG per scenario under ``reports/tracks/`` (:mod:`pipeline.report.tracks`).
+* Fig. 6 ``fig6_R_matrices.png``: Group I result matrices R_FDE (m) and R_MR (%) of every continual
   method at the main buffer size, mean over seeds (row c: after training on tasks 1..c).
-* Fig. 6 ``fig6_case_study.png``: one test case on the real map (target-frame axes, metres): lanes,
-  target history and future, surrounding vehicles, the predicted heatmap (relative to its peak,
-  cells under 2 % of it blank), the six endpoints and the ground truth, after learning 1, 4 and 8
-  tasks, one row per method.
-* Fig. 7 ``fig7_per_task.png``: per-task FDE and MR after all tasks, mean with a ±1 std band.
-* Fig. 8 ``fig8_bwt_by_buffer.png``: Group IV MR-BWT and FDE-BWT by buffer size, mean lines and
-  per-seed points.
+* Fig. 7 ``fig7_case_study.png``: test cases (one of T1, one of T2) on the real map (target frame:
+  lateral x, longitudinal y, metres): lanes, target history and future, surrounding agents, the
+  predicted heatmap (each panel relative to its own peak, cells under 2 % of it blank), the six
+  endpoints and the ground truth, after successive tasks, one row per case and method.
+* Fig. 8 ``fig8_per_task.png``: per-task FDE and MR after all tasks, mean with a ±1 sample-std band.
+* Fig. 9 ``fig9_bwt_by_buffer.png``: Group IV MR-BWT and FDE-BWT by buffer size, mean ± sample std
+  error bars and per-seed points.
 * ``buffer_composition.png``: memory slots per task after each task, per replay method (seed-mean).
+
+Every "std" is the sample standard deviation over seeds (ddof = 1).
 """
 from __future__ import annotations
 
@@ -29,6 +32,18 @@ from pipeline.tasks import GROUPS, TASKS  # noqa: E402
 
 SHORTS = [t.short for t in TASKS]
 DPI = 110
+#: This project's figure files -> the paper's figure numbers (Fig. 5, the scenarios, is reports/tracks/).
+FIGURES: dict[str, int] = {"R_matrices": 6, "case_study": 7, "per_task": 8, "bwt_by_buffer": 9}
+STD = "sample std, ddof = 1"
+
+
+def figure_file(name: str) -> str:
+    """``fig<paper number>_<name>.png`` of a figure of :data:`FIGURES`."""
+    return f"fig{FIGURES[name]}_{name}.png"
+
+
+def figure_title(name: str, text: str) -> str:
+    return f"Fig. {FIGURES[name]}: {text}"
 
 
 def _save(fig: plt.Figure, path: Path) -> None:
@@ -55,14 +70,15 @@ def r_matrices(results: Results, path: Path) -> None:
             ax.set_xticks(range(n), SHORTS[:n], fontsize=7)
             ax.set_yticks(range(n), [f"after {s}" for s in SHORTS[:n]] if j == 0 else [], fontsize=7)
             ax.set_title(f"{LABELS[method]}: {name.replace('R_', '')} ({unit})", fontsize=9)
-    fig.suptitle(f"Fig. 5: Group I result matrices (buffer {sweep.main_buffer}, mean over seeds)", fontsize=10)
+    fig.suptitle(figure_title("R_matrices", f"Group I result matrices (buffer {sweep.main_buffer}, mean over "
+                                            f"{len(sweep.seeds)} seeds)"), fontsize=10)
     _save(fig, path)
 
 
 def per_task(results: Results, path: Path) -> None:
     sweep = results.sweep
     last = len(TASKS) - 1
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.0), layout="constrained")
     x = np.arange(len(TASKS))
     for ax, (name, scale, unit) in zip(axes, (("R_FDE", 1.0, "FDE (m)"), ("R_MR", 100.0, "MR (%)"))):
         for method in sweep.table_methods:
@@ -74,38 +90,43 @@ def per_task(results: Results, path: Path) -> None:
             key = "fde" if name == "R_FDE" else "mr"
             ax.plot(x, [results.reference["cv"][s][key] * scale for s in SHORTS], color="grey", linestyle=":",
                     label=LABELS["cv"])
-        ax.set_xticks(x, SHORTS)
+        ax.set_xticks(x, [f"T{i + 1} {s}" for i, s in enumerate(SHORTS)], fontsize=8)
+        ax.set_xlabel("task (stream order)")
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, ncol=2)
-    fig.suptitle(f"Fig. 7: per-task error after all {len(TASKS)} tasks (mean ± std over seeds, buffer {sweep.main_buffer})",
-                 fontsize=10)
+    fig.suptitle(figure_title("per_task", f"per-task error after all {len(TASKS)} tasks (mean ± {STD}, over "
+                                          f"{len(sweep.seeds)} seeds; buffer {sweep.main_buffer})"), fontsize=10)
     _save(fig, path)
 
 
 def bwt_by_buffer(results: Results, path: Path) -> None:
     sweep = results.sweep
     v = results.values.filter(pl.col("group") == "IV")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.0), layout="constrained")
     sizes = list(sweep.buffer_sizes)
     for ax, (metric, unit) in zip(axes, (("mr_bwt", "MR-BWT (%)"), ("fde_bwt", "FDE-BWT (m)"))):
         for k, method in enumerate(sweep.methods):
             sel = v.filter((pl.col("method") == method) & (pl.col("metric") == metric))
-            means = [sel.filter(pl.col("buffer") == b)["value"].mean() for b in sizes]
-            line, = ax.plot(sizes, means, marker="o", label=LABELS[method])
-            jitter = (k - (len(sweep.methods) - 1) / 2) * 0.03
-            ax.scatter(sel["buffer"].to_numpy() * (1 + jitter), sel["value"].to_numpy(), s=12, alpha=0.5,
-                       color=line.get_color())
+            per_size = [sel.filter(pl.col("buffer") == b)["value"].to_numpy() for b in sizes]
+            means = np.array([p.mean() if p.size else np.nan for p in per_size])
+            stds = np.array([p.std(ddof=1) if p.size > 1 else 0.0 for p in per_size])
+            shift = 1 + (k - (len(sweep.methods) - 1) / 2) * 0.035  # side by side on the log axis
+            bars = ax.errorbar(np.array(sizes) * shift, means, yerr=stds, marker="o", capsize=3, label=LABELS[method])
+            ax.scatter(sel["buffer"].to_numpy() * shift, sel["value"].to_numpy(), s=10, alpha=0.35,
+                       color=bars.lines[0].get_color(), linewidths=0)
         van = v.filter((pl.col("method") == "vanilla") & (pl.col("metric") == metric))["value"].mean()
         if van is not None:
-            ax.axhline(van, color="grey", linestyle=":", label="Vanilla")
+            ax.axhline(van, color="grey", linestyle=":", label="Vanilla (no memory)")
         ax.set_xscale("log", base=2)
         ax.set_xticks(sizes, [str(b) for b in sizes])
+        ax.minorticks_off()
         ax.set_xlabel("buffer size (samples)")
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle("Fig. 8: Group IV backward transfer by buffer size (lines: mean; points: seeds)", fontsize=10)
+    fig.suptitle(figure_title("bwt_by_buffer", f"Group IV backward transfer by buffer size (mean ± {STD}, over "
+                                               f"{len(sweep.seeds)} seeds; points: seeds)"), fontsize=10)
     _save(fig, path)
 
 
@@ -134,40 +155,53 @@ def buffer_composition(results: Results, path: Path) -> None:
     _save(fig, path)
 
 
-def case_study(panels: Sequence[Sequence[dict]], methods: Sequence[str], after: Sequence[int], lanes: list[np.ndarray],
-               title: str, path: Path) -> None:
-    """Draw the case-study grid: ``panels[i][j]`` is method i after ``after[j]`` tasks, a dict with
-    ``heatmap`` [174, 92] probabilities, ``endpoints`` [6, 2], ``fde`` (m), and the shared case data
-    ``agents`` [A, T, F], ``valid`` [A, T], ``future`` [30, 2] (all target frame, m); ``lanes`` are
-    polylines [P, 2] of the lane boundaries in the same frame."""
+def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[int], title: str, path: Path) -> None:
+    """Draw the case-study grid: one row per (case, method), one column per snapshot ``after[j]`` (tasks
+    learned). Each case is a dict with ``label``, ``task`` (0-based index of its task), ``lanes`` (lane
+    boundary polylines [P, 2]), ``agents`` [A, T, F], ``valid`` [A, T], ``future`` [30, 2] (target frame, m)
+    and ``panels[i][j]`` (method i after ``after[j]`` tasks): ``heatmap`` [174, 92] probabilities,
+    ``endpoints`` [6, 2] and ``fde`` (m)."""
     from pipeline.train.model import X_MAX, X_MIN, Y_MAX, Y_MIN
 
-    fig, axes = plt.subplots(len(methods), len(after), figsize=(3.0 * len(after), 4.9 * len(methods)), squeeze=False)
-    for i, method in enumerate(methods):
+    rows = [(case, i) for case in cases for i in range(len(methods))]
+    fig, axes = plt.subplots(len(rows), len(after), figsize=(2.6 * len(after), 4.4 * len(rows)), squeeze=False,
+                             layout="constrained")
+    for r, (case, i) in enumerate(rows):
         for j, k in enumerate(after):
-            ax, p = axes[i, j], panels[i][j]
-            for line in lanes:
-                ax.plot(line[:, 0], line[:, 1], color="0.75", linewidth=0.7)
+            ax, p = axes[r, j], case["panels"][i][j]
+            for n, line in enumerate(case["lanes"]):
+                ax.plot(line[:, 0], line[:, 1], color="0.75", linewidth=0.7, label="lane boundaries" if n == 0 else None)
             heat = p["heatmap"] / max(float(p["heatmap"].max()), 1e-12)  # relative to the panel's peak
             ax.imshow(np.ma.masked_less(heat, 0.02), origin="lower", extent=(X_MIN, X_MAX, Y_MIN, Y_MAX), cmap="Reds",
                       alpha=0.85, vmin=0, vmax=1)
-            agents, valid = p["agents"], p["valid"]
+            agents, valid = case["agents"], case["valid"]
+            first = True
             for a in range(1, agents.shape[0]):
                 if valid[a].any():
                     xy = agents[a][valid[a], :2]
-                    ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", linewidth=1)
+                    ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", linewidth=1,
+                            label="surrounding agents (1 s history, dot: now)" if first else None)
                     ax.scatter(xy[-1, 0], xy[-1, 1], s=10, color="tab:blue")
-            ax.plot(agents[0][valid[0], 0], agents[0][valid[0], 1], color="black", linewidth=1.5, label="target history")
-            ax.plot(p["future"][:, 0], p["future"][:, 1], color="tab:green", linewidth=1.2, label="ground truth")
-            ax.scatter(*p["future"][-1], marker="*", s=90, color="tab:green", zorder=5)
+                    first = False
+            ax.plot(agents[0][valid[0], 0], agents[0][valid[0], 1], color="black", linewidth=1.5,
+                    label="target (1 s history)")
+            ax.plot(case["future"][:, 0], case["future"][:, 1], color="tab:green", linewidth=1.2,
+                    label="ground truth (3 s)")
+            ax.scatter(*case["future"][-1], marker="*", s=90, color="tab:green", zorder=5)
             ax.scatter(p["endpoints"][:, 0], p["endpoints"][:, 1], marker="x", s=30, color="tab:purple", zorder=6,
-                       label="6 endpoints")
+                       label="6 predicted endpoints")
             ax.set_xlim(X_MIN, X_MAX)
             ax.set_ylim(Y_MIN, Y_MAX)
             ax.set_aspect("equal")
-            ax.set_title(f"{LABELS[method]}, after {k} task{'s' if k > 1 else ''}\nFDE {p['fde']:.2f} m", fontsize=9)
+            learned = "" if k > case["task"] else f" ({SHORTS[case['task']]} not yet learned)"
+            ax.set_title(f"{case['label']}\n{LABELS[methods[i]]}, after T{k} {SHORTS[k - 1]}{learned}\n"
+                         f"FDE {p['fde']:.2f} m", fontsize=8)
             ax.tick_params(labelsize=7)
-    axes[0, 0].legend(fontsize=7, loc="lower left")
+            if j == 0:
+                ax.set_ylabel("longitudinal (m)", fontsize=8)
+            ax.set_xlabel("lateral (m)", fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle(title, fontsize=10)
     _save(fig, path)
 

@@ -36,6 +36,24 @@ LABELS: dict[str, str] = {
 }
 METRICS: tuple[str, ...] = ("fde_avg", "fde_bwt", "mr_avg", "mr_bwt", "mr_2m_avg", "mr_2m_bwt")
 REFERENCE_FILE = Path("reference") / "metrics.json"
+#: reports/memory.csv: per run, memory slots per task after each task (method, buffer, seed, after, task, slots).
+MEMORY_FILE = "memory.csv"
+#: The paper's published tables, Table I's counts and headline numbers (ships with the project).
+PAPER_FILE = Path("data/paper_results.json")
+
+
+def load_paper(path: Path = PAPER_FILE) -> dict[str, Any]:
+    """data/paper_results.json, checked for the keys the reports read."""
+    if not path.is_file():
+        raise InputError(f"{path}: the paper's tables are missing (they ship with the project)")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({str(exc)[:60]})") from None
+    missing = [k for k in ("source", "tables", "headline", "table_I_train_samples", "val_cases") if k not in data]
+    if missing:
+        raise InputError(f"{path}: lacks {', '.join(missing)} (expected the file that ships with the project)")
+    return data
 
 
 class MissingRunError(InputError):

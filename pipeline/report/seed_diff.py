@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import InputError
+from pipeline.report.stats import t_interval
 
 _RUN = re.compile(r"^(?P<method>[^/]+)/bs(?P<buffer>\d+)/seed(?P<seed>\d+)/metrics\.json$")
 
@@ -86,8 +87,6 @@ def verdict(diffs: list[SeedDiff], confidence: float) -> Verdict:
 
 def seed_diffs(old_rev: str | None, new_rev: str | None, runs_dir: str, confidence: float) -> list[SeedDiff]:
     """One :class:`SeedDiff` per (group, method, buffer, metric) present at both revisions."""
-    from scipy import stats
-
     old, new = _runs_at(old_rev, runs_dir), _runs_at(new_rev, runs_dir)
     pairs: dict[tuple[str, str, int, str], list[float]] = {}
     for key in sorted(set(old) & set(new)):
@@ -99,10 +98,6 @@ def seed_diffs(old_rev: str | None, new_rev: str | None, runs_dir: str, confiden
                     pairs.setdefault((group, method, buffer, metric), []).append(float(v) - float(o))
     out = []
     for (group, method, buffer, metric), d in pairs.items():
-        n, mean = len(d), sum(d) / len(d)
-        half = math.nan
-        if n >= 2:
-            sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1))
-            half = float(stats.t.ppf(0.5 + confidence / 2.0, n - 1)) * sd / math.sqrt(n)
-        out.append(SeedDiff(group, method, buffer, metric, n, mean, half))
+        iv = t_interval(d, confidence)
+        out.append(SeedDiff(group, method, buffer, metric, iv.n, iv.mean, iv.half))
     return out

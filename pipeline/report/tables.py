@@ -19,7 +19,8 @@ import polars as pl
 from rich.table import Table as RichTable
 
 from pipeline.report.results import LABELS, MEMORY_FREE_RUNS, Sweep
-from pipeline.tasks import GROUPS
+from pipeline.report.stats import paired
+from pipeline.tasks import GROUPS, TASKS
 
 #: Table id -> metric family and title (the paper's numbering).
 GROUP_TABLES: dict[str, tuple[str, str]] = {
@@ -41,6 +42,8 @@ class Cell:
     def text(self, digits: int = 2) -> str:
         if self.mean is None:
             return "–"
+        if digits == 0:  # counts (Table I)
+            return f"{self.mean:,.0f}"
         if self.std is None or self.n < 2:
             return f"{self.mean:.{digits}f}"
         return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
@@ -60,6 +63,8 @@ class Table:
     caption: str
     columns: list[str]
     sections: list[list[Row]]
+    digits: int = 2  #: decimals of the cells (0: counts, with thousands separators)
+    row_header: str = "method"
 
 
 def summarise(seeds: dict[int, float]) -> Cell:
@@ -75,19 +80,8 @@ def summarise(seeds: dict[int, float]) -> Cell:
 
 def beyond_noise(best: dict[int, float], runner_up: dict[int, float], confidence: float) -> bool:
     """Paired t interval of (runner-up − best) over the shared seeds lies entirely above 0."""
-    shared = sorted(set(best) & set(runner_up))
-    if len(shared) < 2:
-        return False
-    diffs = [runner_up[s] - best[s] for s in shared]
-    n = len(diffs)
-    mean = sum(diffs) / n
-    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1))
-    if sd == 0.0:
-        return mean > 0.0
-    from scipy import stats  # imported when needed: keeps `h2c-report` quick to start
-
-    half = stats.t.ppf(0.5 + confidence / 2.0, n - 1) * sd / math.sqrt(n)
-    return mean - half > 0.0
+    shared = set(best) & set(runner_up)
+    return paired({s: best[s] for s in shared}, {s: runner_up[s] for s in shared}, confidence).above_zero
 
 
 def mark_best(sections: list[list[Row]], candidates: set[str], confidence: float) -> None:
@@ -116,7 +110,7 @@ def _seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: s
 
 def _caption(confidence: float, n_seeds: int) -> str:
     return (
-        f"Mean ± std over {n_seeds} seeds. Bold: best per column among the continual learners (not Joint, "
+        f"Mean ± std over {n_seeds} seeds (sample std, ddof = 1). Bold: best per column among the continual learners (not Joint, "
         f"a different protocol, nor the non-learning references); †: beyond seed noise, i.e. a paired t "
         f"interval at {confidence:.0%} over seeds of (runner-up − best) lies above 0. Lower is better; "
         "BWT > 0 is forgetting."
@@ -163,17 +157,40 @@ def buffer_table(values: pl.DataFrame, sweep: Sweep, confidence: float, train_sa
     )
 
 
+def data_table(data: dict[str, dict[str, int]], paper: dict | None = None) -> Table:
+    """Table I: per task, the training samples and test cases of the data used (``data[short]`` with
+    ``train_samples`` and ``test_cases``), beside the paper's when given (data/paper_results.json); the
+    groups in the caption."""
+    columns = ["train samples", "test cases"]
+    if paper:
+        columns += ["paper: train samples", "paper: test cases"]
+    rows, totals = [], [0.0] * len(columns)
+    for t in TASKS:
+        counts = [data.get(t.short, {}).get("train_samples"), data.get(t.short, {}).get("test_cases")]
+        if paper:
+            counts += [paper["table_I_train_samples"].get(t.short), paper["val_cases"].get(t.short)]
+        rows.append(Row(t.short, f"T{t.index + 1} {t.short} ({t.kind})",
+                        [Cell(None if c is None else float(c), None, 1) for c in counts]))
+        totals = [a + (c or 0) for a, c in zip(totals, counts)]
+    total = [Row("total", "all tasks", [Cell(v, None, 1) for v in totals])]
+    groups = [f"Group {g}: T1–T{n} ({', '.join(t.short for t in TASKS[:n])})" for g, n in GROUPS.items()]
+    caption = ("Training samples: targets of the train split; test cases: the val split, one target per case. "
+               + "; ".join(groups) + ".")
+    title = "Table I: the data per task" + (", beside the paper's (INTERACTION)" if paper else "")
+    return Table("I", title, caption, columns, [rows, total], digits=0, row_header="task")
+
+
 # -- renderers --------------------------------------------------------------------------------------
 def to_rich(table: Table) -> RichTable:
     out = RichTable(title=table.title, caption=table.caption, caption_justify="left", title_justify="left")
-    out.add_column("method")
+    out.add_column(table.row_header)
     for c in table.columns:
         out.add_column(c, justify="right")
     for i, section in enumerate(table.sections):
         for k, row in enumerate(section):
             cells = []
             for cell in row.cells:
-                text = cell.text() + (" †" if cell.significant else "")
+                text = cell.text(table.digits) + (" †" if cell.significant else "")
                 cells.append(f"[bold green]{text}[/]" if cell.best else text)
             out.add_row(row.label, *cells, end_section=k == len(section) - 1 and i < len(table.sections) - 1)
     return out
@@ -181,9 +198,9 @@ def to_rich(table: Table) -> RichTable:
 
 def to_markdown(table: Table) -> str:
     def fmt(cell: Cell) -> str:
-        text = cell.text() + ("&nbsp;†" if cell.significant else "")
+        text = cell.text(table.digits) + ("&nbsp;†" if cell.significant else "")
         return f"**{text}**" if cell.best else text
-    lines = [f"**{table.title}**", "", "| method | " + " | ".join(table.columns) + " |",
+    lines = [f"**{table.title}**", "", f"| {table.row_header} | " + " | ".join(table.columns) + " |",
              "|---|" + "---:|" * len(table.columns)]
     for i, section in enumerate(table.sections):
         if i:  # a rule between sections: an empty-looking separator row
@@ -205,6 +222,8 @@ def to_latex(table: Table) -> str:
     def fmt(cell: Cell) -> str:
         if cell.mean is None:
             return "--"
+        if table.digits == 0:
+            return f"{cell.mean:,.0f}".replace(",", "{,}")
         text = f"{cell.mean:.2f}" + (rf" $\pm$ {cell.std:.2f}" if cell.std is not None and cell.n > 1 else "")
         text = rf"\textbf{{{text}}}" if cell.best else text
         return text + (r"$^\dagger$" if cell.significant else "")
@@ -212,7 +231,7 @@ def to_latex(table: Table) -> str:
         "% " + _latex_escape(table.caption),
         r"\begin{tabular}{l" + "r" * len(table.columns) + "}",
         r"\toprule",
-        "Method & " + " & ".join(_latex_escape(c) for c in table.columns) + r" \\",
+        table.row_header.capitalize() + " & " + " & ".join(_latex_escape(c) for c in table.columns) + r" \\",
         r"\midrule",
     ]
     for i, section in enumerate(table.sections):

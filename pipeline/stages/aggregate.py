@@ -1,6 +1,6 @@
 """Stage ``aggregate``: every run that params.yaml ``sweep`` lists -> ``reports/`` (see :mod:`pipeline.report.aggregate`).
 
-Reads params ``sweep``, ``report``, ``train.runs_dir``, ``train.snapshots``, ``data.samples_dir``,
+Reads data/paper_results.json (Table I's paper columns, the headline) and params ``sweep``, ``report``, ``train.runs_dir``, ``train.snapshots``, ``data.samples_dir``,
 ``data.maps_dir`` and ``model`` (to rebuild the predictor for the case study). A missing or
 incomplete run is an error naming it and the ``dvc repro`` target that makes it.
 """
@@ -18,7 +18,7 @@ from rich.console import Console
 from pipeline.errors import clean_errors
 from pipeline.params import load_params
 from pipeline.report.aggregate import REPORTS, aggregate
-from pipeline.report.results import Sweep, load_results
+from pipeline.report.results import PAPER_FILE, Sweep, load_paper, load_results
 
 
 @clean_errors
@@ -33,8 +33,9 @@ def main(
     with console.status(f"reading {len(sweep.runs())} runs"):
         results = load_results(sweep)
     train_samples = sum(results.train_samples.values())
+    paper = load_paper(PAPER_FILE)
     with console.status("writing tables, plots and figures"):
-        aggregate(p, results, train_samples, out)
+        aggregate(p, results, train_samples, out, paper)
     console.print(f"{len(sweep.runs())} runs over {len(sweep.seeds)} seeds -> {out}/ (README.md, metrics.json, plots/, figures/)")
 
 

@@ -1,0 +1,242 @@
+"""What the numbers show, in sentences generated from the per-seed results (reports/README.md, README.md).
+
+Every comparative sentence comes with the tables' seed-noise test (:func:`pipeline.report.stats.paired`,
+at ``report.confidence``): a difference whose paired t interval over the seeds holds 0 is said to be
+"within seed noise", one whose interval excludes 0 "beyond seed noise". Nothing here is written by
+hand; :func:`claims` returns markdown bullets.
+
+Inputs: ``values`` is ``reports/runs.csv`` (FDE in m, MR in %; references with seed −1), ``memory``
+``reports/memory.csv`` (memory slots per task after the last task, per run).
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import polars as pl
+
+from pipeline.report.results import LABELS, Sweep
+from pipeline.report.stats import Interval, paired, t_interval
+from pipeline.tasks import GROUPS, TASKS
+
+#: The paper's headline figures (abstract, conclusion), as data/paper_results.json ``headline`` defines them.
+HEADLINE_MR = "mr_bwt_reduction_vs_vanilla_points"
+HEADLINE_FDE = "fde_bwt_reduction_vs_vanilla_m_as_stated"
+
+
+def _unit(metric: str) -> str:
+    return "m" if metric.startswith("fde") else "%"
+
+
+def _num(value: float, metric: str) -> str:
+    text = f"{value:.2f}" if metric.startswith("fde") else f"{value:.1f}"
+    return text.replace("-", "−")
+
+
+def _with_unit(value: float, metric: str) -> str:
+    return f"{_num(value, metric)} {'m' if metric.startswith('fde') else 'points' if 'bwt' in metric else '%'}"
+
+
+def _name(metric: str) -> str:
+    return metric.replace("_2m", " 2 m").replace("_", "-").upper()
+
+
+def seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: str) -> dict[int, float]:
+    sel = values.filter((pl.col("method") == method) & (pl.col("buffer") == buffer) & (pl.col("group") == group)
+                        & (pl.col("metric") == metric))
+    return dict(zip(sel["seed"].to_list(), sel["value"].to_list()))
+
+
+def _mean(s: dict[int, float]) -> float:
+    return sum(s.values()) / len(s)
+
+
+def noise(iv: Interval, metric: str, confidence: float, what: str) -> str:
+    """``beyond seed noise (paired 95 % interval of <what>: lo to hi m)`` or ``within seed noise (...)``."""
+    verdict = "beyond seed noise" if iv.beyond_noise else "within seed noise"
+    if iv.n < 2:
+        return f"{verdict} (one seed: no interval)"
+    return (f"{verdict} (paired {confidence:.0%} interval of {what}: {_num(iv.lo, metric)} to "
+            f"{_num(iv.hi, metric)} {_unit(metric).replace('%', 'points')})")
+
+
+@dataclass(frozen=True)
+class Headline:
+    """The paper's two headline numbers computed on per-seed values: MR-BWT reduction (mean over the groups of
+    Vanilla − H2C, points) and FDE-BWT reduction (sum over the groups of Vanilla − H2C, m), each with the
+    interval over seeds of the per-seed figure."""
+
+    mr_points: Interval
+    fde_m: Interval
+
+
+def headline(values: pl.DataFrame, sweep: Sweep, confidence: float, method: str = "h2c") -> Headline:
+    """:class:`Headline` of ``method`` at the main buffer against Vanilla, paired by seed."""
+    out = []
+    for metric, combine in (("mr_bwt", lambda xs: sum(xs) / len(xs)), ("fde_bwt", sum)):
+        van = {g: seeds(values, "vanilla", 0, g, metric) for g in GROUPS}
+        ours = {g: seeds(values, method, sweep.main_buffer, g, metric) for g in GROUPS}
+        shared = sorted(set.intersection(*(set(van[g]) & set(ours[g]) for g in GROUPS)))
+        out.append(t_interval([combine([van[g][s] - ours[g][s] for g in GROUPS]) for s in shared], confidence))
+    return Headline(*out)
+
+
+def paper_headline(paper: dict) -> tuple[float, float]:
+    """The same two figures recomputed from the paper's own Tables II and III (means)."""
+    t2, t3 = paper["tables"]["II"]["values"], paper["tables"]["III"]["values"]
+    mr = sum(t3["Vanilla"][g]["mr_bwt"]["mean"] - t3["H2C"][g]["mr_bwt"]["mean"] for g in GROUPS) / len(GROUPS)
+    fde = sum(t2["Vanilla"][g]["fde_bwt"]["mean"] - t2["H2C"][g]["fde_bwt"]["mean"] for g in GROUPS)
+    return mr, fde
+
+
+def _forgetting(values: pl.DataFrame, confidence: float, n_seeds: int) -> str:
+    parts, verdicts, everywhere = [], [], True
+    for metric in ("fde_bwt", "mr_bwt"):
+        per = [seeds(values, "vanilla", 0, g, metric) for g in GROUPS]
+        ivs = [t_interval(list(s.values()), confidence) for s in per]
+        parts.append(f"{_name(metric)} {' / '.join(_num(_mean(s), metric) for s in per)} "
+                     f"{'m' if metric.startswith('fde') else 'points'}")
+        above = [g for g, iv in zip(GROUPS, ivs) if iv.above_zero]
+        everywhere &= len(above) == len(GROUPS)
+        if len(above) == len(GROUPS):
+            where = "in every group"
+        else:
+            held = [f"{g} ({_num(iv.lo, metric)} to {_num(iv.hi, metric)})" for g, iv in zip(GROUPS, ivs)
+                    if not iv.above_zero]
+            where = (f"in Groups {', '.join(above)}" if above else "in no group") + \
+                    f"; it holds 0 (within seed noise of no forgetting) in {', '.join(held)}"
+        narrow = min(zip(GROUPS, ivs), key=lambda gi: gi[1].lo)
+        verdicts.append(f"for {_name(metric)} {where}" + (
+            f" (narrowest: Group {narrow[0]}, {_num(narrow[1].lo, metric)} to {_num(narrow[1].hi, metric)} "
+            f"{'m' if metric.startswith('fde') else 'points'})"
+            if len(above) == len(GROUPS) else ""))
+    lead = "Vanilla forgets" if everywhere else "Vanilla's forgetting"
+    return (f"**{lead}**: {parts[0]} and {parts[1]} in Groups {'–'.join((next(iter(GROUPS)), list(GROUPS)[-1]))}; "
+            f"the {confidence:.0%} t interval over the {n_seeds} seeds lies above 0 " + "; and ".join(verdicts) + ".")
+
+
+def _learns(values: pl.DataFrame, confidence: float) -> str | None:
+    if not values.filter(pl.col("method") == "cv").height:
+        return None
+    ratios, below = [], []
+    for g in GROUPS:
+        joint, cv = seeds(values, "joint", 0, g, "fde_avg"), seeds(values, "cv", 0, g, "fde_avg")
+        ratios.append(_mean(joint) / _mean(cv))
+        below.append(paired(cv, joint, confidence).below_zero)
+    lower = [g for g, b in zip(GROUPS, below) if b]
+    every = "in every group" if all(below) else f"in Groups {', '.join(lower)}" if lower else "in no group"
+    lead = "The predictor learns" if all(below) else "Joint against the constant-velocity floor"
+    return (f"**{lead}**: Joint's FDE-AVG is {min(ratios):.2f}–{max(ratios):.2f} × the "
+            f"constant-velocity predictor's (CV) in Groups I–IV "
+            f"({' / '.join(_num(_mean(seeds(values, 'joint', 0, g, 'fde_avg')), 'fde') for g in GROUPS)} m against "
+            f"{' / '.join(_num(_mean(seeds(values, 'cv', 0, g, 'fde_avg')), 'fde') for g in GROUPS)} m): lower beyond seed "
+            f"noise {every}.")
+
+
+def _ranking(values: pl.DataFrame, methods: Sequence[str], buffer: int, group: str, metric: str,
+             confidence: float) -> str:
+    """Best of ``methods`` at ``buffer`` against the runner-up, with the verdict."""
+    ranked = sorted(((m, seeds(values, m, buffer, group, metric)) for m in methods), key=lambda ms: _mean(ms[1]))
+    if len(ranked) < 2:
+        return f"{LABELS[ranked[0][0]]} is the only replay method"
+    (best, b), (second, r) = ranked[0], ranked[1]
+    return (f"{LABELS[best]}'s is the lowest; against {LABELS[second]}'s, the runner-up, "
+            + noise(paired(b, r, confidence), metric, confidence, f"{LABELS[second]} − {LABELS[best]}"))
+
+
+def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
+    group, out = list(GROUPS)[-1], []
+    for metric in ("fde_bwt", "mr_bwt"):
+        van = seeds(values, "vanilla", 0, group, metric)
+        listed = ", ".join(f"{LABELS[m]} {_num(_mean(seeds(values, m, sweep.main_buffer, group, metric)), metric)}"
+                           for m in sorted(sweep.methods,
+                                           key=lambda m: _mean(seeds(values, m, sweep.main_buffer, group, metric))))
+        below = [m for m in sweep.methods if paired(van, seeds(values, m, sweep.main_buffer, group, metric),
+                                                     confidence).below_zero]
+        within = [m for m in sweep.methods if m not in below]
+        vs = (f"below Vanilla's beyond seed noise: {', '.join(LABELS[m] for m in below) or 'none'}"
+              + (f"; within seed noise of it: {', '.join(LABELS[m] for m in within)}" if within else ""))
+        out.append(f"{_name(metric)} {listed} {_unit(metric).replace('%', 'points')} against Vanilla's "
+                   f"{_with_unit(_mean(van), metric)}: "
+                   f"{_ranking(values, sweep.methods, sweep.main_buffer, group, metric, confidence)}; {vs}")
+    return f"**Replay** (Group {group}, buffer {sweep.main_buffer}): " + ". ".join(out) + "."
+
+
+def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
+    group, out = list(GROUPS)[-1], []
+    for metric in ("fde_bwt", "mr_bwt"):
+        cells = []
+        for b in sweep.buffer_sizes:
+            ranked = sorted(((m, seeds(values, m, b, group, metric)) for m in sweep.methods), key=lambda ms: _mean(ms[1]))
+            (best, s1) = ranked[0]
+            if len(ranked) < 2:
+                cells.append(f"{b}: {LABELS[best]} ({_num(_mean(s1), metric)}; the only replay method)")
+                continue
+            (second, s2) = ranked[1]
+            iv = paired(s1, s2, confidence)
+            cells.append(f"{b}: {LABELS[best]} ({_num(_mean(s1), metric)}; against {LABELS[second]} "
+                         f"{'beyond' if iv.beyond_noise else 'within'} seed noise)")
+        out.append(f"lowest {_name(metric)} at buffer " + ", ".join(cells))
+    return f"**By buffer size** (Table IV, Group {group}): " + "; ".join(out) + "."
+
+
+def _extra(values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
+    group, out = list(GROUPS)[-1], []
+    for extra in sweep.extra_methods:
+        parts = []
+        for metric in ("fde_avg", "fde_bwt"):
+            e = seeds(values, extra, sweep.main_buffer, group, metric)
+            best = min(sweep.methods, key=lambda m: _mean(seeds(values, m, sweep.main_buffer, group, metric)))
+            b = seeds(values, best, sweep.main_buffer, group, metric)
+            text = (f"{_name(metric)} {_with_unit(_mean(e), metric)} against {LABELS[best]}'s "
+                    f"{_num(_mean(b), metric)} (the lowest of the main rows): "
+                    + noise(paired(b, e, confidence), metric, confidence, f"{LABELS[extra]} − {LABELS[best]}"))
+            if metric == "fde_avg":
+                j = seeds(values, "joint", 0, group, metric)
+                text += (f"; against Joint's {_num(_mean(j), metric)}: "
+                         + noise(paired(j, e, confidence), metric, confidence, f"{LABELS[extra]} − Joint"))
+            parts.append(text)
+        out.append(f"**{LABELS[extra]}** (an extra row; Group {group}, buffer {sweep.main_buffer}): " + ". ".join(parts) + ".")
+    return out
+
+
+def _headline(values: pl.DataFrame, sweep: Sweep, confidence: float, paper: dict | None) -> str | None:
+    if "h2c" not in sweep.methods:
+        return None
+    h = headline(values, sweep, confidence)
+    stated = (paper or {}).get("headline", {})
+    versus = (lambda key: f"; paper: {stated[key]}" if key in stated else "")
+    return (f"**The paper's headline measures** on these runs (buffer {sweep.main_buffer}): H2C reduces MR-BWT "
+            f"against Vanilla by {_num(h.mr_points.mean, 'mr')} points (mean over Groups I–IV of Vanilla − H2C"
+            f"{versus(HEADLINE_MR)}), {noise(h.mr_points, 'mr', confidence, 'the per-seed figure')}; "
+            f"and FDE-BWT by {_num(h.fde_m.mean, 'fde')} m (the sum over the four groups, as the paper computes its "
+            f"figure{versus(HEADLINE_FDE)}), {noise(h.fde_m, 'fde', confidence, 'the per-seed figure')}.")
+
+
+def _memory(memory: pl.DataFrame | None, sweep: Sweep) -> str | None:
+    if memory is None or not memory.height:
+        return None
+    last, first = TASKS[-1].short, TASKS[0].short
+    sel = memory.filter((pl.col("buffer") == sweep.main_buffer) & (pl.col("after") == last) & (pl.col("task") == first))
+    parts = []
+    for m in [*sweep.methods, *sweep.extra_methods]:
+        slots = sel.filter(pl.col("method") == m)["slots"]
+        if slots.len():
+            lo, hi = int(slots.min()), int(slots.max())
+            span = f"{lo}" if lo == hi else f"{lo}–{hi}"
+            parts.append(f"{LABELS[m]} {span}")
+    note = " (H2C: its two buffers, M_sp and M_cp, together; `buffer.json` does not split them)" \
+        if "h2c" in sweep.methods else ""
+    return (f"**Memory** (`reports/figures/buffer_composition.png`): after all {len(TASKS)} tasks, slots of the "
+            f"{sweep.main_buffer} holding T1 ({first}) samples, range over seeds: {', '.join(parts)}{note}; an even "
+            f"share would be {sweep.main_buffer // len(TASKS)}.")
+
+
+def claims(values: pl.DataFrame, sweep: Sweep, confidence: float, memory: pl.DataFrame | None = None,
+           paper: dict | None = None) -> list[str]:
+    """The markdown bullets of "What the numbers show", in order; each sentence from the numbers."""
+    n = len(sweep.seeds)
+    bullets = [_forgetting(values, confidence, n), _learns(values, confidence), _replay(values, sweep, confidence),
+               _by_buffer(values, sweep, confidence), *_extra(values, sweep, confidence),
+               _headline(values, sweep, confidence, paper), _memory(memory, sweep)]
+    return [f"- {b}" for b in bullets if b]
