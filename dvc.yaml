@@ -192,7 +192,10 @@ stages:
     deps:
       - pipeline/report/results.py
       - pipeline/report/tables.py
+      - pipeline/report/stats.py
+      - pipeline/report/claims.py
       - pipeline/report/figures.py
+      - pipeline/report/tracks.py
       - pipeline/report/aggregate.py
       - pipeline/train/model.py
       - pipeline/stages/aggregate.py

@@ -5,6 +5,8 @@ import contextlib
 import json
 import math
 import os
+import shutil
+import stat
 import tempfile
 import time
 from collections.abc import Iterator
@@ -17,6 +19,18 @@ from pipeline.errors import InputError
 TMP_SUFFIX = ".tmp"
 
 
+def _special(path: Path) -> bool:
+    """``path`` exists and is not a regular file or directory (a character device such as /dev/null or a
+    terminal, a FIFO, a socket), or lies under /dev or /proc (/dev/stdout redirected to the shell's file)."""
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    if stat.S_ISDIR(mode):
+        return False
+    return not stat.S_ISREG(mode) or str(path.absolute()).startswith(("/dev/", "/proc/"))
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is renamed onto ``path``.
@@ -24,9 +38,21 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     A failure or a kill leaves no partial file at ``path`` (only, at worst, a hidden
     ``.<name>.*.tmp`` sibling; the next successful write of ``path`` removes such leftovers).
     A parent that exists but is not a directory, or a ``path`` that is a directory, is an
-    :class:`~pipeline.errors.InputError` naming it.
+    :class:`~pipeline.errors.InputError` naming it. Only regular files and new paths are
+    replaced: a symlink to a regular file is followed (the file is replaced, the link stays),
+    and a character device, FIFO or socket (``/dev/null``, ``/dev/stdout``, a named pipe) is
+    written straight into, once the output is complete, never renamed over.
     """
     path = Path(path)
+    if _special(path):
+        with tempfile.TemporaryDirectory(prefix="h2c-out-") as tmp_dir:
+            tmp_path = Path(tmp_dir) / path.name
+            yield tmp_path
+            with open(tmp_path, "rb") as src, open(path, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        return
+    if path.is_symlink() and path.is_file():
+        path = Path(os.path.realpath(path))
     for parent in (path.parent, *path.parent.parents):
         if parent.exists() or parent.is_symlink():
             if not parent.is_dir():

@@ -40,18 +40,50 @@ def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: b
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
+#: Bounds of a parameters file: bytes, nesting depth and values after YAML aliases are expanded (a "billion
+#: laughs" file of 1 KB expands to 10^9 values; params.yaml holds about 300).
+MAX_PARAMS_BYTES = 1 << 20
+MAX_PARAMS_DEPTH = 20
+MAX_PARAMS_VALUES = 100_000
+
+
+def _check_size(params: Any, path: Path) -> None:
+    """Walk ``params`` as code that reads it would (aliases expanded), stopping at the bounds."""
+    seen = 0
+    stack: list[tuple[Any, int]] = [(params, 0)]
+    while stack:
+        node, depth = stack.pop()
+        seen += 1
+        if seen > MAX_PARAMS_VALUES:
+            raise ParamsError(f"{path}: expands to more than {MAX_PARAMS_VALUES:,} values (YAML aliases of aliases?); "
+                              "expected a plain parameters file")
+        if depth > MAX_PARAMS_DEPTH:
+            raise ParamsError(f"{path}: nested deeper than {MAX_PARAMS_DEPTH} levels; expected a plain parameters file")
+        if isinstance(node, dict):
+            stack.extend((v, depth + 1) for v in node.values())
+        elif isinstance(node, list):
+            stack.extend((v, depth + 1) for v in node)
+
+
 def load_params(path: str | Path = "params.yaml") -> dict[str, Any]:
+    """The parameters file, bounded (:data:`MAX_PARAMS_BYTES`, depth, expanded size), with unique keys."""
     path = Path(path)
     if not path.is_file():
         raise ParamsError(f"{path}: parameters file not found")
+    if path.stat().st_size > MAX_PARAMS_BYTES:
+        raise ParamsError(f"{path}: {path.stat().st_size:,} bytes; expected a parameters file of at most "
+                          f"{MAX_PARAMS_BYTES:,} bytes")
     try:
         params = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         raise ParamsError(f"{path}: not valid YAML: {_yaml_error_text(exc)}") from None
+    except RecursionError:
+        raise ParamsError(f"{path}: nested too deeply to read; expected a plain parameters file") from None
     except (UnicodeDecodeError, OSError) as exc:
         raise ParamsError(f"{path}: not a readable text file ({cut(str(exc), 100)})") from None
     if not isinstance(params, dict):
         raise ParamsError(f"{path}: expected a mapping at top level")
+    _check_size(params, path)
     return params
 
 
@@ -122,6 +154,19 @@ def check_data_section(params: dict[str, Any], source: str = "params.yaml") -> d
         if not isinstance(value, str) or not value.strip():
             raise ParamsError(f"{source}: data.{key} is {clip(value)}; expected a path (a non-empty string)")
     return section
+
+
+def check_runs_dir(params: dict[str, Any], source: str = "params.yaml") -> Path:
+    """``train.runs_dir``: a path inside the project, the working directory (runs are its DVC outputs)."""
+    value = get(params, "train.runs_dir", source)
+    if not isinstance(value, str) or not value.strip():
+        raise ParamsError(f"{source}: train.runs_dir is {clip(value)}; expected a path (a non-empty string)")
+    path, root = Path(value), Path.cwd().resolve()
+    real = (root / path).resolve()
+    if real != root and root not in real.parents:
+        raise ParamsError(f"{source}: train.runs_dir {value!r} leads out of the project ({root}); expected a path "
+                          "inside it (the runs are this repository's DVC outputs), e.g. runs")
+    return path
 
 
 def params_hash(section: Any) -> str:

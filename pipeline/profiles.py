@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import io
+import re
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,12 @@ def _merge(target: Any, overlay: dict[str, Any], prefix: str, source: Path) -> l
 
 
 def apply_profile(name: str, params: Path = Path("params.yaml"), profiles_dir: Path = PROFILES_DIR) -> list[str]:
-    """Write profile ``name``'s keys into ``params``; returns the dotted keys that changed."""
+    """Write profile ``name``'s keys into ``params``; returns the dotted keys that changed. ``name`` is a
+    profile's name (a file stem of ``profiles/``), never a path."""
+    if not re.fullmatch(r"[A-Za-z0-9_-]+", name):
+        known = sorted(p.stem for p in profiles_dir.glob("*.yaml")) if profiles_dir.is_dir() else []
+        raise InputError(f"profile {name[:60]!r}: expected a profile name (letters, digits, - and _), not a path; "
+                         f"known: {', '.join(known) or 'none'}")
     source = profiles_dir / f"{name}.yaml"
     if not source.is_file():
         known = sorted(p.stem for p in profiles_dir.glob("*.yaml")) if profiles_dir.is_dir() else []

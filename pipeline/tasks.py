@@ -34,3 +34,20 @@ def task_by_scenario(scenario: str) -> Task:
         if t.scenario == scenario:
             return t
     raise KeyError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+
+
+def check_scenarios(values: object, source: str = "params.yaml") -> list[str]:
+    """params ``scenarios``: a list of known scenario names (:data:`SCENARIOS`), each once."""
+    from pipeline.errors import clip
+    from pipeline.params import ParamsError
+
+    if not isinstance(values, list) or not values:
+        raise ParamsError(f"{source}: scenarios is {clip(values)}; expected a list of scenario names")
+    for v in values:
+        if v not in SCENARIOS:
+            raise ParamsError(f"{source}: scenarios: {clip(v)} is not a scenario of the stream; expected one of "
+                              f"{', '.join(SCENARIOS)}")
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise ParamsError(f"{source}: scenarios lists {', '.join(twice)} twice")
+    return list(values)

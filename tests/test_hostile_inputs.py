@@ -587,7 +587,7 @@ def test_timestamp_checked_against_frame_id(tmp_path: Path) -> None:
 
 
 def test_failed_val_split_keeps_both_previous_files(tmp_path: Path) -> None:
-    (result, text), samples = _preprocess(tmp_path, on_ln(), on_ln())
+    (result, text), samples = _preprocess(tmp_path, on_ln(), on_ln().with_columns(pl.col("x") + 1.5))  # not the train cases
     assert result.exit_code == 0, text
     before = {p: p.read_bytes() for p in samples.rglob("*.parquet")}
     bad_val = track(1, "1").filter(pl.col("frame_id") < 40).with_columns(pl.col("x") + 910.0, pl.col("y") + 1004.0)

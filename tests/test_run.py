@@ -298,7 +298,8 @@ def write_parquet(path: Path, split: Batch, scenario: str, name: str) -> None:
     pq.write_table(table, path)
 
 
-def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path) -> None:
+def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # the project: train.runs_dir lies inside it
     samples = tmp_path / "samples"
     for i in range(2):
         write_parquet(samples / "train" / f"{TASKS[i].scenario}.parquet", fake_split(8, i), TASKS[i].scenario, "train")

@@ -205,8 +205,8 @@ def test_stage_end_to_end_with_real_map(tmp_path: Path) -> None:
     raw = tmp_path / "raw"
     # on LN's drivable area at t_c (the stage refuses splits whose targets lie off the map)
     cases = pl.concat([track(c, str(t), x0=910.0 + 3 * t, y0=1003.0 + c, speed=6.0) for c in (1, 2) for t in (1, 2)])
-    for split in ("train", "val"):
-        write_tracks(cases, raw / split / f"{scenario}_{split}.csv")
+    write_tracks(cases, raw / "train" / f"{scenario}_train.csv")
+    write_tracks(cases.with_columns(pl.col("x") + 1.5), raw / "val" / f"{scenario}_val.csv")  # not the train cases
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({
         "data": {"raw_root": str(raw), "maps_dir": str(Path(__file__).parents[1] / "data" / "maps"),

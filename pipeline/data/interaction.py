@@ -66,6 +66,19 @@ LIMITS: dict[str, float] = {
     "length": 30.0,
     "width": 6.0,
 }
+#: What a real vehicle's track cannot do between two consecutive frames (100 ms); each is an error naming the
+#: file, case, track and frame (:func:`_check_motion`). The simulator's tracks stay far inside them (position
+#: against velocity: at most 5 mm per frame; acceleration: at most 6.6 m/s^2).
+MOTION_LIMITS: dict[str, float] = {
+    "jump_m": 1.0,  # |displacement - 0.1 s x mean reported velocity| in one frame (a teleport, a swapped row)
+    "accel": 20.0,  # |change of the reported velocity| / 0.1 s (m/s^2): 2 g, beyond any car's braking
+    "velocity_mismatch": 0.5,  # median over a file's moving steps of that error / the step (vx/vy mislabelled)
+    "moving_m": 0.2,  # steps shorter than this (2 m/s) do not count for the median
+    "heading_rad": np.pi / 2,  # a car faster than heading_speed moving more than 90 deg off its heading
+    "heading_speed": 5.0,
+}
+#: Most agents in one case: INTERACTION's cases hold at most a few dozen; 20,000 would need gigabytes per case.
+MAX_AGENTS_PER_CASE = 1_000
 #: Frame spacing of ``timestamp_ms`` (10 Hz).
 FRAME_MS = 100
 #: Longest CSV line accepted (bytes); INTERACTION rows are about 100 bytes.
@@ -334,6 +347,14 @@ def _check_structure(path: Path, df: pl.DataFrame, split: str | None) -> None:
         (pl.col("agent_type").first() == CAR).alias("is_car"),
         pl.col(_ROW).min(),
     )
+    crowded = per_track.group_by("case_id").agg(pl.len().alias("agents"), pl.col(_ROW).min()).filter(
+        pl.col("agents") > MAX_AGENTS_PER_CASE).sort(_ROW)
+    if crowded.height:
+        r = crowded.row(0, named=True)
+        raise InteractionFormatError(
+            f"{path}: case {r['case_id']} (from row {r[_ROW]}) holds {r['agents']:,} agents; expected at most "
+            f"{MAX_AGENTS_PER_CASE:,} per case (INTERACTION's cases hold a few dozen)"
+        )
     dup_tracks = per_track.filter(pl.col("n") != pl.col("frames")).sort(_ROW)
     if dup_tracks.height:
         t = dup_tracks.row(0, named=True)
@@ -367,6 +388,130 @@ def _check_structure(path: Path, df: pl.DataFrame, split: str | None) -> None:
                 f"{path}: {_cases_text(bad, len(bad))}, column 'track_id': expected (validation split) at "
                 f"least one 'car' with a complete {N_FRAMES}-frame track to serve as the case's target"
             )
+
+
+def _check_motion(path: Path, df: pl.DataFrame) -> None:
+    """Per track, consecutive frames must be physically consistent (:data:`MOTION_LIMITS`): the displacement
+    matches the reported velocity, the velocity changes within a car's acceleration, a moving car faces where
+    it goes; over the file, positions and velocities must agree (a header with vx and vy swapped)."""
+    lim, dt = MOTION_LIMITS, FRAME_MS / 1000.0
+    key = ["case_id", "track_id"]
+    steps = (
+        df.sort(*key, "frame_id")
+        .with_columns(
+            pl.col("frame_id").diff().over(key).alias("gap"),
+            (pl.col("x").diff() - dt * (pl.col("vx") + pl.col("vx").shift(1)) / 2).over(key).alias("ex"),
+            (pl.col("y").diff() - dt * (pl.col("vy") + pl.col("vy").shift(1)) / 2).over(key).alias("ey"),
+            ((pl.col("x").diff() ** 2 + pl.col("y").diff() ** 2).sqrt()).over(key).alias("step"),
+            ((pl.col("vx").diff() ** 2 + pl.col("vy").diff() ** 2).sqrt() / dt).over(key).alias("accel"),
+        )
+        .filter(pl.col("gap") == 1)
+        .with_columns((pl.col("ex") ** 2 + pl.col("ey") ** 2).sqrt().alias("error"))
+    )
+
+    def fail(bad: pl.DataFrame, what: str) -> None:
+        r = bad.sort(_ROW).row(0, named=True)
+        raise InteractionFormatError(
+            f"{path}: row {r[_ROW]} (case {r['case_id']}, track {r['track_id']}, frame {r['frame_id'] - 1} -> "
+            f"{r['frame_id']}): {what(r)}" + (f"; {bad.height - 1} more such step(s)" if bad.height > 1 else "")
+        )
+
+    moving = steps.filter(pl.col("step") > lim["moving_m"])
+    if moving.height:
+        median = float((moving["error"] / moving["step"]).median())
+        if median > lim["velocity_mismatch"]:
+            raise InteractionFormatError(
+                f"{path}: columns 'vx', 'vy': the reported velocities do not match the positions (median error "
+                f"{100 * median:.0f} % of the distance moved per frame over {moving.height} moving steps; expected "
+                f"at most {100 * lim['velocity_mismatch']:.0f} %): are vx and vy swapped or mislabelled in the header?"
+            )
+    jumps = steps.filter(pl.col("error") > lim["jump_m"])
+    if jumps.height:
+        fail(jumps, lambda r: f"moves {r['step']:.2f} m in 100 ms, {r['error']:.2f} m away from where its reported "
+                              f"velocity (vx, vy) takes it; expected at most {lim['jump_m']:g} m (a real vehicle does "
+                              "not jump)")
+    hard = steps.filter(pl.col("accel") > lim["accel"])
+    if hard.height:
+        fail(hard, lambda r: f"velocity changes at {r['accel']:.1f} m/s^2; expected at most {lim['accel']:g} m/s^2")
+    off = ((pl.arctan2("vy", "vx") - pl.col("psi_rad") + np.pi) % (2 * np.pi) - np.pi).abs()
+    wrong_way = steps.filter((pl.col("agent_type") == CAR) & ((pl.col("vx") ** 2 + pl.col("vy") ** 2).sqrt()
+                                                            > lim["heading_speed"]) & (off > lim["heading_rad"]))
+    if wrong_way.height:
+        fail(wrong_way, lambda r: f"a car moving at {np.hypot(r['vx'], r['vy']):.1f} m/s more than 90 deg away from "
+                                  f"its heading psi_rad {r['psi_rad']:.2f}; expected a car faster than "
+                                  f"{lim['heading_speed']:g} m/s to face where it goes")
+
+
+#: Two tracks are the same track when their positions at five frames spread over their span (the same frame
+#: ids) are all within this distance (m): an exact copy, or one with rounding or small noise added.
+SAME_TRACK_M = 0.25
+MIN_SHARED_FRAMES = 10  #: shorter tracks are not compared
+MIN_TRAVEL_M = 2.0  #: nor tracks that move less than this: cars waiting at one stop line look alike in any data
+#: A test case is a training case when at least this share of its compared tracks (and at least two) are
+#: tracks of one training case; single look-alike tracks are not (the simulator's cars leave one stop line
+#: alike: 7-55 such tracks per scenario in the default data), so a case with one moving track is not checked.
+SHARED_CASE_SHARE = 0.5
+_POINTS = 5
+
+
+def track_signatures(df: pl.DataFrame) -> pl.DataFrame:
+    """Per (case, track) of at least :data:`MIN_SHARED_FRAMES` frames moving at least :data:`MIN_TRAVEL_M`:
+    five frame ids spread over its span (``f0..f4``) and its positions there (``x0, y0, .. x4, y4``, m), and
+    the number of such tracks in its case (``tracks``); small, to compare a train split with a val split."""
+    key = ["case_id", "track_id"]
+    ends = df.group_by(key).agg(pl.col("frame_id").min().alias("first"), pl.col("frame_id").max().alias("last"))
+    ends = ends.filter(pl.col("last") - pl.col("first") + 1 >= MIN_SHARED_FRAMES).with_columns(
+        (pl.col("first") + (pl.col("last") - pl.col("first")) * i // (_POINTS - 1)).alias(f"f{i}") for i in range(_POINTS))
+    out = ends.drop("first", "last")
+    for i in range(_POINTS):
+        at = df.select(*key, pl.col("frame_id").alias(f"f{i}"), pl.col("x").alias(f"x{i}"), pl.col("y").alias(f"y{i}"))
+        out = out.join(at, on=[*key, f"f{i}"], how="inner")
+    last = _POINTS - 1
+    out = out.filter(((pl.col(f"x{last}") - pl.col("x0")) ** 2 + (pl.col(f"y{last}") - pl.col("y0")) ** 2).sqrt()
+                     >= MIN_TRAVEL_M)
+    return out.with_columns(pl.len().over("case_id").alias("tracks"))
+
+
+def shared_tracks(train: pl.DataFrame, val: pl.DataFrame) -> pl.DataFrame:
+    """Val tracks that are also train tracks (:func:`track_signatures` of each split): rows ``val_case,
+    val_track, train_case, train_track, val_tracks`` (the val case's compared tracks), sorted."""
+    cell = [pl.col("x0").floor().cast(pl.Int64).alias("cx"), pl.col("y0").floor().cast(pl.Int64).alias("cy")]
+    t = train.with_columns(cell)
+    offsets = pl.DataFrame({"dx": [-1, -1, -1, 0, 0, 0, 1, 1, 1], "dy": [-1, 0, 1] * 3})
+    v = val.with_columns(cell).join(offsets, how="cross").with_columns(pl.col("cx") + pl.col("dx"),
+                                                                        pl.col("cy") + pl.col("dy"))
+    pairs = v.join(t, on=[*(f"f{i}" for i in range(_POINTS)), "cx", "cy"], suffix="_t")
+    close = pl.all_horizontal([(pl.col(f"{a}{i}") - pl.col(f"{a}{i}_t")).abs() <= SAME_TRACK_M
+                               for i in range(_POINTS) for a in "xy"])
+    return (pairs.filter(close)
+            .select(pl.col("case_id").alias("val_case"), pl.col("track_id").alias("val_track"),
+                    pl.col("case_id_t").alias("train_case"), pl.col("track_id_t").alias("train_track"),
+                    pl.col("tracks").alias("val_tracks"))
+            .unique().sort("val_case", "val_track", "train_case", "train_track"))
+
+
+def shared_cases(train: pl.DataFrame, val: pl.DataFrame) -> pl.DataFrame:
+    """(val_case, train_case, shared, val_tracks) where at least :data:`SHARED_CASE_SHARE` of the val case's
+    compared tracks, and at least two, are tracks of that one train case: a copied (or near-copied) case."""
+    per = shared_tracks(train, val).group_by("val_case", "train_case").agg(
+        pl.col("val_track").n_unique().alias("shared"), pl.col("val_tracks").first())
+    return per.filter((pl.col("shared") >= 2) & (pl.col("shared") >= SHARED_CASE_SHARE * pl.col("val_tracks"))
+                      ).sort("val_case", "train_case")
+
+
+def check_no_shared_cases(train: pl.DataFrame, val: pl.DataFrame, train_path: Path, val_path: Path) -> None:
+    """:func:`shared_cases` of the two splits' signatures must be empty; else an error naming the cases."""
+    shared = shared_cases(train, val)
+    if shared.height:
+        r = shared.row(0, named=True)
+        cases = shared["val_case"].unique().sort().to_list()
+        listed = ", ".join(map(str, cases[:10])) + (" ..." if len(cases) > 10 else "")
+        raise InteractionFormatError(
+            f"{val_path}: {len(cases)} test case(s) are also training cases of {train_path.name} (val cases "
+            f"{listed}; e.g. val case {r['val_case']}: {r['shared']} of its {r['val_tracks']} moving tracks are "
+            f"tracks of train case {r['train_case']}, within {SAME_TRACK_M} m); expected disjoint splits: "
+            "forgetting measured on trained cases measures memory"
+        )
 
 
 def split_of(path: str | Path) -> str | None:
@@ -416,6 +561,7 @@ def read_tracks(path: str | Path, split: str | None = None,
     df = df.with_columns(pl.col("case_id").cast(pl.Int64))
     _check_timestamps(path, df)
     _check_structure(path, df, split)
+    _check_motion(path, df)
     return df.select(COLUMNS)
 
 

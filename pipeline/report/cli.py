@@ -20,7 +20,7 @@ from rich.table import Table as RichTable
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path
 from pipeline.report.claims import HEADLINE_FDE, HEADLINE_MR, headline, paper_headline
-from pipeline.report.results import LABELS, MEMORY_FILE, PAPER_FILE, Sweep, load_paper
+from pipeline.report.results import LABELS, MEMORY_FILE, METRICS, PAPER_FILE, Sweep, load_paper
 from pipeline.report.tables import (
     GROUP_TABLES,
     Cell,
@@ -54,6 +54,22 @@ class Metric(str, Enum):
     mr = "mr"
 
 
+def _check_sweep(sweep: Sweep, meta: dict[str, Any]) -> None:
+    """Types of reports/sweep.json (raises TypeError/ValueError, turned into one named error by :func:`_load`)."""
+    ints = [*sweep.seeds, *sweep.buffer_sizes, sweep.main_buffer]
+    if any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in ints):
+        raise TypeError("seeds and buffer sizes must be integers >= 0")
+    if any(not isinstance(m, str) for m in (*sweep.methods, *sweep.extra_methods)):
+        raise TypeError("methods must be names")
+    for name in ("methods", "extra_methods", "seeds", "buffer_sizes"):
+        values = getattr(sweep, name)
+        if len(set(values)) != len(values):
+            raise ValueError(f"{name} lists a value twice: {list(values)}")
+    confidence = meta.get("confidence", 0.95)
+    if not isinstance(confidence, float) or not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence {confidence!r} is not in (0, 1)")
+
+
 def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
     runs, sweep_file = reports / "runs.csv", reports / "sweep.json"
     for path in (runs, sweep_file):
@@ -62,13 +78,32 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
     try:
         meta = json.loads(sweep_file.read_text())
         sweep = Sweep.from_json(meta)
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        _check_sweep(sweep, meta)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{sweep_file}: not a sweep description written by `aggregate` ({str(exc)[:60]})") from None
     try:
         values = pl.read_csv(runs, schema={"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64,
                                            "group": pl.String, "metric": pl.String, "value": pl.Float64})
     except (pl.exceptions.ComputeError, pl.exceptions.SchemaError, OSError) as exc:
         raise InputError(f"{runs}: not the per-seed table written by `aggregate` ({str(exc)[:60]})") from None
+    cells = pl.any_horizontal(pl.col("method", "buffer", "seed", "group", "metric", "value").is_null())
+    bad = values.with_row_index("line", offset=2).filter(cells | ~pl.col("value").is_finite())
+    if bad.height:
+        r = bad.row(0, named=True)
+        raise InputError(f"{runs}: line {r.pop('line')}: {r}: every cell must be set and 'value' a finite number; "
+                         "rerun `dvc repro aggregate`")
+    key = ["method", "buffer", "seed", "group", "metric"]
+    dup = values.filter(pl.struct(key).is_duplicated())
+    if dup.height:
+        r = dup.row(0, named=True)
+        raise InputError(f"{runs}: {dup.height} rows share one key, e.g. method {r['method']}, buffer {r['buffer']}, "
+                         f"seed {r['seed']}, group {r['group']}, metric {r['metric']}; expected one row per key "
+                         "(a duplicated row would bias the mean); rerun `dvc repro aggregate`")
+    unknown = values.filter(~pl.col("group").is_in(list(GROUPS)) | ~pl.col("metric").is_in(list(METRICS)))
+    if unknown.height:
+        r = unknown.row(0, named=True)
+        raise InputError(f"{runs}: group {r['group']!r} / metric {r['metric']!r}: expected groups {', '.join(GROUPS)} "
+                         f"and metrics {', '.join(METRICS)}")
     expected = {(m, b, s) for m, b, s in ((k.method, k.buffer, k.seed) for k in sweep.runs())}
     found = set(values.select("method", "buffer", "seed").unique().iter_rows())
     missing = sorted(expected - found)
@@ -105,7 +140,7 @@ def _emit(tables: list[Table], fmt: Format, out: Optional[Path], console: Consol
     text = to_csv(tables) if fmt is Format.csv else "\n".join(
         (to_markdown if fmt is Format.markdown else to_latex)(t) for t in tables
     )
-    if out is None:
+    if out is None or str(out) == "-":
         sys.stdout.write(text)
         return
     if out.is_dir():
@@ -126,7 +161,8 @@ def _check_groups(group: Optional[list[str]]) -> list[str]:
 FORMAT = typer.Option(Format.rich, "--format", "-f", help="rich (terminal), markdown, latex or csv.")
 GROUP = typer.Option(None, "--group", "-g", help="Group(s) I..IV (repeat the option; default: all).")
 METRIC = typer.Option(None, "--metric", "-m", help="fde or mr (default: both).")
-OUT = typer.Option(None, "--out", "-o", help="Write to this file instead of the terminal.")
+OUT = typer.Option(None, "--out", "-o", help="Write to this file instead of the terminal ('-': stdout; a device or "
+                                              "FIFO is written into, a regular file replaced atomically).")
 REPORTS = typer.Option(Path("reports"), "--reports", help="The reports directory.")
 
 

@@ -16,6 +16,7 @@ error with the command that makes it. :func:`load_results` reads each run's ``me
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, clip
 from pipeline.params import ParamsError, check_keys, get
 from pipeline.tasks import GROUPS, TASKS
 
@@ -105,6 +106,9 @@ class Sweep:
 
         methods, extra = tuple(get(params, "sweep.methods")), tuple(get(params, "sweep.extra_methods") or ())
         for name, values in (("methods", methods), ("extra_methods", extra)):
+            if len(set(values)) != len(values):
+                twice = sorted({m for m in values if values.count(m) > 1})
+                raise ParamsError(f"params.yaml: sweep.{name} lists {', '.join(map(str, twice))} twice: {list(values)!r}")
             for m in values:
                 if m not in SETTINGS or m in MEMORY_FREE_RUNS:
                     replay = [k for k in SETTINGS if k not in MEMORY_FREE_RUNS]
@@ -114,7 +118,9 @@ class Sweep:
                     )
         if set(methods) & set(extra):
             raise ParamsError(f"params.yaml: sweep.methods and sweep.extra_methods share {sorted(set(methods) & set(extra))}")
-        return cls(seeds, main, methods, sizes, extra, Path(get(params, "train.runs_dir")))
+        from pipeline.params import check_runs_dir
+
+        return cls(seeds, main, methods, sizes, extra, check_runs_dir(params))
 
     def to_json(self) -> dict[str, Any]:
         """The sweep as ``reports/sweep.json`` records it (read back by :meth:`from_json`)."""
@@ -171,12 +177,77 @@ def _read_json(path: Path, key: RunKey | None) -> dict[str, Any]:
         raise MissingRunError(f"{path}: not valid JSON ({str(exc)[:60]}){how}") from None
 
 
+def _number(value: Any) -> bool:
+    """A JSON number (not a bool, not a string such as "1e3") and finite (not NaN or Infinity)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _matrix(data: dict[str, Any], name: str, path: Path) -> np.ndarray:
     rows = data.get(name)
     n = len(TASKS)
     if not isinstance(rows, list) or len(rows) != n or any(not isinstance(r, list) or len(r) != n for r in rows):
         raise MissingRunError(f"{path}: {name} must be a {n} x {n} matrix")
+    for r, row in enumerate(rows):
+        for c, v in enumerate(row):
+            if v is not None and not _number(v):
+                raise MissingRunError(f"{path}: {name}[{r}][{c}] is {clip(v)}; expected a finite number or null "
+                                      "(not evaluated)")
+            if v is not None and (v < 0 or (name != "R_FDE" and v > 1)):
+                expected = "an error (>= 0, m)" if name == "R_FDE" else "a miss rate (a fraction in [0, 1])"
+                raise MissingRunError(f"{path}: {name}[{r}][{c}] is {v!r}; expected {expected}")
     return np.array([[np.nan if v is None else float(v) for v in r] for r in rows])
+
+
+def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str) -> None:
+    """Every group summary is a finite number (or null where undefined) and equals what the run's R matrices
+    give (:func:`pipeline.train.metrics.group_summary`): a hand-edited summary or matrix is named. Joint's BWT is
+    null (Joint learns every task at once: it has no backward transfer)."""
+    from pipeline.train.metrics import group_summary  # torch: only when runs are read (aggregate)
+
+    if not isinstance(groups, dict):
+        raise MissingRunError(f"{path}: 'groups' is {clip(groups)}; expected a mapping of group summaries")
+    with np.errstate(all="ignore"):
+        expected = group_summary(matrices["R_FDE"], matrices["R_MR"], {g: GROUPS[g] for g in groups if g in GROUPS},
+                                 matrices["R_MR2m"])
+    for group, values in groups.items():
+        if group not in GROUPS:
+            raise MissingRunError(f"{path}: groups.{clip(group)}: not a group (expected {', '.join(GROUPS)})")
+        if not isinstance(values, dict):
+            raise MissingRunError(f"{path}: groups.{group} is {clip(values)}; expected a mapping of metrics")
+        for metric, value in values.items():
+            where = f"{path}: groups.{group}.{metric}"
+            if metric not in METRICS:
+                raise MissingRunError(f"{where}: not a metric (expected {', '.join(METRICS)})")
+            if value is None:
+                if not (method == "joint" and metric.endswith("_bwt")) and math.isfinite(expected[group][metric]):
+                    raise MissingRunError(f"{where} is null, but the R matrices give {expected[group][metric]:.6g}")
+                continue
+            if not _number(value):
+                raise MissingRunError(f"{where} is {clip(value)}; expected a finite number")
+            want = expected[group][metric]
+            if not math.isclose(value, want, rel_tol=1e-9, abs_tol=1e-9):
+                raise MissingRunError(f"{where} is {value!r}, but the run's R matrices give {want:.6g}: the file was "
+                                      "edited or is corrupt; rerun the run")
+
+
+def _check_buffer(buffer: Any, key: RunKey, path: Path) -> list[dict]:
+    """``after_each_task``: per task, non-negative integer slots summing to at most the buffer size."""
+    shorts = {t.short for t in TASKS}
+    if not isinstance(buffer, list):
+        raise MissingRunError(f"{path}: after_each_task is {clip(buffer)}; expected a list, one entry per task")
+    for i, entry in enumerate(buffer):
+        slots = entry.get("slots") if isinstance(entry, dict) else None
+        if not isinstance(slots, dict) or entry.get("after") not in shorts or set(slots) - shorts:
+            raise MissingRunError(f"{path}: after_each_task[{i}] must hold 'after' (a task) and 'slots' "
+                                  f"{{task: count}} over the tasks {', '.join(t.short for t in TASKS)}")
+        bad = [t for t, v in slots.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
+        if bad:
+            raise MissingRunError(f"{path}: after_each_task[{i}].slots.{bad[0]} is {clip(slots[bad[0]])}; expected "
+                                  "a count >= 0")
+        if key.buffer and sum(slots.values()) > key.buffer:
+            raise MissingRunError(f"{path}: after_each_task[{i}] holds {sum(slots.values())} slots, more than the "
+                                  f"buffer size {key.buffer}")
+    return buffer
 
 
 def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str, dict[str, float | None]], list[dict]]:
@@ -194,7 +265,9 @@ def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str
             f"missing; finish it with `dvc repro {key.stage}`"
         )
     matrices = {name: _matrix(data, name, path) for name in ("R_FDE", "R_MR", "R_MR2m")}
-    buffer = _read_json(sweep.run_dir(key) / "buffer.json", key).get("after_each_task", [])
+    _check_groups(data["groups"], matrices, path, key.method)
+    buffer_path = sweep.run_dir(key) / "buffer.json"
+    buffer = _check_buffer(_read_json(buffer_path, key).get("after_each_task", []), key, buffer_path)
     return matrices, data["groups"], buffer
 
 
@@ -219,10 +292,18 @@ def load_results(sweep: Sweep) -> Results:
     ref_path = sweep.runs_dir / REFERENCE_FILE
     ref = _read_json(ref_path, None)
     reference = ref.get("predictors", {})
+    if not isinstance(reference, dict):
+        raise MissingRunError(f"{ref_path}: 'predictors' is {clip(reference)}; expected a mapping")
     for name, per_task in reference.items():
         shorts = [t.short for t in TASKS]
-        if set(per_task) != set(shorts):
-            raise MissingRunError(f"{ref_path}: predictor {name} lacks tasks {sorted(set(shorts) - set(per_task))}")
+        if not isinstance(per_task, dict) or set(per_task) != set(shorts):
+            raise MissingRunError(f"{ref_path}: predictor {name} must hold the tasks {', '.join(shorts)}")
+        for t in shorts:
+            for k in ("fde", "mr", "mr_2m"):
+                v = per_task[t].get(k) if isinstance(per_task[t], dict) else None
+                if not _number(v) or v < 0:
+                    raise MissingRunError(f"{ref_path}: predictors.{name}.{t}.{k} is {clip(v)}; expected a finite "
+                                          "number >= 0")
         for group, n in GROUPS.items():
             tasks = shorts[:n]
             for metric, key, scale in (("fde", "fde", 1.0), ("mr", "mr", 100.0), ("mr_2m", "mr_2m", 100.0)):
@@ -234,5 +315,8 @@ def load_results(sweep: Sweep) -> Results:
               "value": pl.Float64}
     comp_schema = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "after": pl.String, "task": pl.String,
                    "slots": pl.Int64}
+    counts = ref.get("train_samples", {})
+    if not isinstance(counts, dict) or any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in counts.values()):
+        raise MissingRunError(f"{ref_path}: 'train_samples' must map each task to a count >= 0")
     return Results(sweep, pl.DataFrame(rows, schema=schema), matrices, pl.DataFrame(comp, schema=comp_schema), reference,
-                   ref.get("train_samples", {}))
+                   counts)

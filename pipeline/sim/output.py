@@ -68,6 +68,31 @@ def _ignored(rel: str) -> bool:
     return name == ".gitignore" or rel == MARKER or (name.startswith(".") and name.endswith(TMP_SUFFIX))
 
 
+def _check_no_link_out(out_dir: Path, to_write: Iterable[str]) -> None:
+    """No symlink inside ``out_dir`` (a folder or a file), and no path to write, may lead out of it: the
+    guard checks the files under ``out_dir`` itself, so a ``train/`` linked to another dataset's folder
+    would otherwise be written through. (``out_dir`` itself may be a link, e.g. to a larger disk.)"""
+    root = Path(os.path.realpath(out_dir))
+
+    def outside(path: Path) -> bool:
+        real = Path(os.path.realpath(path))
+        return real != root and root not in real.parents
+
+    for top, dirs, files in os.walk(out_dir):
+        for name in sorted(dirs + files):
+            path = Path(top) / name
+            if path.is_symlink() and outside(path):
+                raise InputError(
+                    f"{path}: a symlink out of simulate.out_dir {out_dir} (to {os.path.realpath(path)}); the simulator "
+                    "never writes through a link to another directory: remove the link or point simulate.out_dir "
+                    "at a directory of its own"
+                )
+    for rel in to_write:
+        if outside(out_dir / rel):
+            raise InputError(f"{out_dir / rel}: leads out of simulate.out_dir {out_dir} (to "
+                             f"{os.path.realpath(out_dir / rel)}); refusing to write there")
+
+
 def claim_out_dir(out_dir: str | Path, to_write: Iterable[str], lock: str | Path = "dvc.lock") -> None:
     """Check that ``out_dir`` holds only the simulator's files, then record ``to_write`` (paths relative
     to ``out_dir``) in its marker *before* they are written. :class:`InputError` otherwise, naming the
@@ -75,6 +100,7 @@ def claim_out_dir(out_dir: str | Path, to_write: Iterable[str], lock: str | Path
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"{out_dir}: simulate.out_dir exists and is not a directory")
+    _check_no_link_out(out_dir, to_write)
     owned = _read_marker(out_dir)
     lock_outs: dict[str, str] | None = None
     adopted: set[str] = set()

@@ -20,11 +20,12 @@ import functools
 from pathlib import Path
 from typing import Any, Optional
 
+import polars as pl
 import typer
 from rich.console import Console
 
 from pipeline.errors import clean_errors
-from pipeline.data.interaction import read_tracks
+from pipeline.data.interaction import check_no_shared_cases, read_tracks, track_signatures
 from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path
 from pipeline.params import check_data_section, get, load_params
@@ -50,10 +51,15 @@ def preprocess_scenario(
     bounds = (world.x0 - MAP_MARGIN_M, world.y0 - MAP_MARGIN_M,
               world.x0 + cols * world.world_resolution + MAP_MARGIN_M, world.y0 + rows * world.world_resolution + MAP_MARGIN_M)
     summaries = []
+    signatures: dict[str, tuple[Path, pl.DataFrame]] = {}
     with contextlib.ExitStack() as outputs:  # every split renamed into place only if all succeed
         for split in splits:
             csv = raw_root / split / f"{scenario}_{split}.csv"
             tracks = read_tracks(csv, split=split, bounds=bounds)
+            signatures[split] = (csv, track_signatures(tracks))
+            if len(signatures) == len(SPLITS):  # both splits read: no test case may be a training case
+                (train_csv, train_sig), (val_csv, val_sig) = signatures["train"], signatures["val"]
+                check_no_shared_cases(train_sig, val_sig, train_csv, val_csv)
             n_cases = tracks["case_id"].n_unique()
             tmp = outputs.enter_context(atomic_path(samples_dir / split / f"{scenario}.parquet"))
             with progress_bar(console=console, transient=True) as progress:

@@ -22,7 +22,7 @@ from pipeline.errors import clean_errors
 from pipeline.params import check_data_section, get, load_params
 from pipeline.progress import progress_bar
 from pipeline.report.tracks import tracks_figure
-from pipeline.tasks import task_by_scenario
+from pipeline.tasks import check_scenarios, task_by_scenario
 
 OUT_DIR = Path("reports/tracks")
 
@@ -38,7 +38,7 @@ def main(
     source = str(params)
     check_data_section(p, source)
     raw_root, maps_dir = Path(get(p, "data.raw_root", source)), Path(get(p, "data.maps_dir", source))
-    scenarios = [scenario] if scenario else list(get(p, "scenarios", source))
+    scenarios = [scenario] if scenario else check_scenarios(get(p, "scenarios", source), source)
     for sc in scenarios:
         task_by_scenario(sc)
     console = Console()

@@ -21,7 +21,7 @@ from rich.table import Table
 
 from pipeline.errors import clean_errors
 from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
-from pipeline.params import ParamsError, get, load_params
+from pipeline.params import check_data_section, check_runs_dir, ParamsError, get, load_params
 from pipeline.train.run import (
     CHECKPOINT,
     SNAPSHOT_DIR,
@@ -49,7 +49,7 @@ def main(
     params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
     method: str = typer.Option(..., "--method", help="vanilla, er, der, derpp, gss, agem, h2c, h2c_sp_only, h2c_cp_only or joint."),
     seed: int = typer.Option(..., "--seed", min=0, help="Seed of model initialisation, task order and replay draws."),
-    buffer_size: int = typer.Option(..., "--buffer-size", help="Total memory of the method (ignored by vanilla/joint)."),
+    buffer_size: int = typer.Option(..., "--buffer-size", min=0, help="Total memory of the method (ignored by vanilla/joint)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
     tasks: Optional[int] = typer.Option(None, "--tasks", help=f"Run only the first N tasks (default: all {len(TASKS)})."),
     restart_stale: bool = typer.Option(
@@ -64,11 +64,13 @@ def main(
     """
     check_method(method, buffer_size)
     p = load_params(params)
+    check_data_section(p, str(params))
     cfg = TrainConfig.from_params(p, method, source=str(params))  # checks train.device too
-    model_cfg = ModelConfig.from_params(p)
+    model_cfg = ModelConfig.from_params(p, str(params))
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]
-    out_dir = out if out is not None else default_run_dir(Path(get(p, "train.runs_dir")), method, seed, buffer_size)
+    model_cfg.check_raster(*stream[0].train["raster"].shape[2:])
+    out_dir = out if out is not None else default_run_dir(check_runs_dir(p, str(params)), method, seed, buffer_size)
     n_parameters = count_parameters(HeatmapPredictor(model_cfg, in_channels))
     Console().print(f"HeatmapPredictor: {n_parameters:,} parameters, {in_channels} raster channels", highlight=False)
     used = {

@@ -58,6 +58,10 @@ def main(
     except SweepError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False)
         raise typer.Exit(2)
+    except KeyboardInterrupt:
+        console.print("sweep: stopped (Ctrl-C); the runs that were running stopped with it and keep their "
+                      "checkpoints, finished runs are in dvc.lock: rerun `h2c-stage sweep` to resume", highlight=False)
+        raise typer.Exit(130) from None
     done = sum(o.state == "done" for o in outcomes.values())
     table = failure_table(outcomes)
     console.print(f"sweep: {done} of {len(outcomes)} run(s) done and committed to dvc.lock", highlight=False)
@@ -70,6 +74,35 @@ def main(
                 for line in o.error:
                     console.print(f"    {line}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
+
+
+def connect(address: str, timeout: float = 60.0):
+    """A :class:`distributed.Client` of the scheduler at ``address``, or a :class:`SweepError` within about
+    ``timeout`` seconds: refused, unreachable, or a server that accepts the connection and never answers
+    (Dask's own ``timeout`` covers only the first two). The attempt runs in a daemon thread, so a server
+    that never answers cannot keep the process alive."""
+    import threading
+
+    from distributed import Client
+
+    result: dict[str, object] = {}
+
+    def attempt() -> None:
+        try:
+            result["client"] = Client(address, timeout=timeout)
+        except Exception as exc:  # noqa: BLE001 (reported below, in the caller's thread)
+            result["error"] = exc
+
+    thread = threading.Thread(target=attempt, name="dask-connect", daemon=True)
+    thread.start()
+    thread.join(timeout + 5)
+    if "client" in result:
+        return result["client"]
+    if "error" in result:
+        raise SweepError(f"--address {address}: cannot connect to a Dask scheduler "
+                         f"({' '.join(str(result['error']).split())[:160]})")
+    raise SweepError(f"--address {address}: no Dask scheduler answered within {timeout:.0f} s (the connection was "
+                     "accepted, but nothing replied: is it a Dask scheduler's address?)")
 
 
 def _sweep(root, todo, address, workers, runs_per_gpu, use_gpu, worker_root, console):
@@ -86,7 +119,7 @@ def _sweep(root, todo, address, workers, runs_per_gpu, use_gpu, worker_root, con
                                    dashboard_address=":0")  # on 127.0.0.1, a free port
         client = Client(cluster)
     else:
-        client = Client(address, timeout=60)
+        client = connect(address)
     try:
         info = client.scheduler_info(n_workers=-1) if "n_workers" in Client.scheduler_info.__code__.co_varnames \
             else client.scheduler_info()

@@ -82,4 +82,8 @@ def select(specs: list[StageSpec], patterns: list[str] | None) -> list[StageSpec
     """The specs whose stage name matches one of the glob ``patterns`` (all when none are given)."""
     if not patterns:
         return specs
+    for p in patterns:  # a typo ('trian*') must not read as "every stage is up to date"
+        if not any(fnmatch.fnmatchcase(s.name, p) for s in specs):
+            names = ", ".join(s.name for s in specs[:3]) + (", ..." if len(specs) > 3 else "")
+            raise SweepError(f"--stages {p!r} matches no training stage of dvc.yaml (they are named like {names})")
     return [s for s in specs if any(fnmatch.fnmatchcase(s.name, p) for p in patterns)]

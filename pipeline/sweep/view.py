@@ -7,6 +7,7 @@ On a terminal a :class:`rich.live.Live` table, refreshed each poll; otherwise on
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import time
 from pathlib import Path
@@ -32,10 +33,12 @@ def _read(path: Path) -> dict[str, Any] | None:
 def run_wall_s(run_dir: Path) -> float | None:
     """Total recorded wall time (train + eval, every unit) of a finished run, from its timing.json."""
     info = _read(run_dir / "timing.json")
-    units = (info or {}).get("wall_time_s") or []
-    if not units:
+    units = info.get("wall_time_s") if isinstance(info, dict) else None
+    try:
+        total = sum(float(u.get("train_s", 0.0)) + float(u.get("eval_s", 0.0)) for u in units or [])
+    except (AttributeError, TypeError, ValueError):  # a hand-edited or foreign file: no time shown, no crash
         return None
-    return sum(float(u.get("train_s", 0.0)) + float(u.get("eval_s", 0.0)) for u in units)
+    return total if units and math.isfinite(total) else None
 
 
 def task_reached(run_dir: Path) -> int:

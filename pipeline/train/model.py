@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from h2c.grads import conv2d_weight_grads
 from h2c.interface import Batch
+from pipeline.errors import clip
 from pipeline.params import ParamsError
 
 # -- heatmap grid (metres, target frame) ------------------------------------------------------------
@@ -71,6 +72,10 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+#: Largest values of the ``model:`` keys (a typo such as channels: 100000 would allocate hundreds of GB).
+MODEL_LIMITS: dict[str, int] = {"channels": 256, "depth": 6, "agent_hidden": 1024, "groups": 256}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Width/depth of the predictor (params.yaml ``model:``).
@@ -89,25 +94,36 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         for name in ("channels", "depth", "agent_hidden", "groups"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ParamsError(f"params.yaml: model.{name} must be a positive integer, got {value!r}")
+            value, high = getattr(self, name), MODEL_LIMITS[name]
+            if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= high:
+                raise ParamsError(f"params.yaml: model.{name} must be an integer in 1..{high}, got {clip(value)}")
         if self.channels % self.groups:
             raise ParamsError(
                 f"params.yaml: model.groups ({self.groups}) must divide model.channels ({self.channels})"
             )
 
+    def check_raster(self, height: int, width: int) -> None:
+        """Each of the ``depth`` stride-2 levels needs at least one pixel of a ``height`` x ``width`` raster."""
+        if min(height, width) < 2**self.depth:
+            raise ParamsError(
+                f"params.yaml: model.depth {self.depth} halves the {height} x {width} raster (preprocess."
+                f"raster_resolution) below one pixel; expected depth <= {max(1, min(height, width).bit_length() - 1)}"
+            )
+
     @classmethod
-    def from_params(cls, params: dict[str, Any]) -> ModelConfig:
-        """Config from the whole params dict (its ``model`` section); unknown keys are an error."""
+    def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> ModelConfig:
+        """Config from the whole params dict (its ``model`` section); unknown keys are an error naming ``source``."""
         section = params.get("model")
         if not isinstance(section, dict):
-            raise ParamsError("params.yaml: missing section 'model'")
+            raise ParamsError(f"{source}: missing section 'model'")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(section) - known)
         if unknown:
-            raise ParamsError(f"params.yaml: unknown key(s) model.{', model.'.join(unknown)}; known: {sorted(known)}")
-        return cls(**section)
+            raise ParamsError(f"{source}: unknown key(s) model.{', model.'.join(unknown)}; known: {sorted(known)}")
+        try:
+            return cls(**section)
+        except ParamsError as exc:
+            raise ParamsError(str(exc).replace("params.yaml:", f"{source}:", 1)) from None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -152,8 +152,12 @@ class TrainConfig:
             if name == "device":
                 check_device(value, source)
                 values[name] = value
-            elif name in ("lr", "alpha", "beta"):
+            elif name == "lr":
+                values[name] = number(value, key, low=0.0, low_open=True, high=1.0, source=source)
+            elif name in ("alpha", "beta"):
                 values[name] = number(value, key, low=0.0, source=source)
+            elif name == "threads":  # more threads than CPUs: spin-waits, or a MemoryError for thousands
+                values[name] = number(value, key, integer=True, low=1, high=os.cpu_count() or 1, source=source)
             else:
                 values[name] = number(value, key, integer=True, low=1, source=source)
         return cls(**values)
@@ -508,6 +512,8 @@ class Run:
             missing = [k for k in _CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
             if missing or not isinstance(state.get("identity"), dict):
                 reason = f"not a run checkpoint (missing {', '.join(missing) or 'identity'})"
+            else:
+                reason = self._inconsistency(state)
         if reason is None:
             return state
         aside = path.with_name(path.name + ".corrupt")
@@ -516,6 +522,34 @@ class Run:
             f"{path}: {reason}; moved it to {aside.name}. Rerun the same command to start this run over from "
             f"task 1, or remove the run directory {self.out_dir}"
         )
+
+    def _inconsistency(self, state: dict[str, Any]) -> str | None:
+        """Why a checkpoint's parts disagree (None when they agree): the rows done (``units``) against the filled
+        rows of every R matrix, the wall times, the memory composition and the snapshots, and their types."""
+        rows = state["units"]
+        if not isinstance(rows, list) or not all(isinstance(r, int) and not isinstance(r, bool) and r >= 0
+                                                 for r in rows) or len(set(rows)) != len(rows):
+            return f"not a consistent checkpoint: units {cut(repr(rows), 60)} is not a list of distinct task rows"
+        R = state["R"]
+        if not isinstance(R, dict) or set(R) != set(MATRICES):
+            return f"not a consistent checkpoint: R must hold the matrices {', '.join(sorted(MATRICES))}"
+        for name, m in R.items():
+            k = m.shape[0] if isinstance(m, torch.Tensor) and m.ndim == 2 else 0
+            if not k or m.shape != (k, k) or not m.is_floating_point() or any(r >= k for r in rows):
+                return (f"not a consistent checkpoint: R[{name!r}] is not a square float tensor covering the rows "
+                        f"done {rows}")
+            filled = [r for r in range(k) if bool(torch.isfinite(m[r, : r + 1]).all())]
+            if sorted(filled) != sorted(rows):
+                return (f"not a consistent checkpoint: units says rows {rows} are done, but R[{name!r}] has rows "
+                        f"{filled} filled")
+        for key in ("wall_time_s", "composition"):
+            if not isinstance(state[key], list) or len(state[key]) != len(rows):
+                return f"not a consistent checkpoint: {key} must hold one entry per unit done ({len(rows)})"
+        names = set(state.get("snapshots") or {})
+        allowed = {f"model_T{r + 1}.pt" for r in rows}
+        if not isinstance(state.get("snapshots", {}), dict) or names - allowed:
+            return f"not a consistent checkpoint: snapshots {sorted(names - allowed)} of tasks not done"
+        return None
 
     def _check_data(self, path: Path, identity: dict[str, Any], rows: Any) -> None:
         """The sample files of the tasks the checkpoint has trained or evaluated (tasks 1..max row + 1)
