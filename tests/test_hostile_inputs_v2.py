@@ -436,3 +436,24 @@ def test_ctrl_c_on_the_sweep_driver_is_one_line_saying_how_to_resume(tmp_path: P
     result, text = invoke(sweep_cli.main, [])
     assert result.exit_code == 130
     assert "sweep: stopped (Ctrl-C)" in text and "rerun `h2c-stage sweep` to resume" in text
+
+
+def test_a_run_file_with_a_repeated_key_is_refused(tmp_path: Path) -> None:
+    sw = report_sweep(tmp_path)
+    write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4})
+    path = sw.run_dir(RunKey("h2c", 10, 0)) / "metrics.json"
+    text = path.read_text()
+    path.write_text(text.replace('"method":', '"groups": {}, "method":', 1))  # "groups" twice: json keeps the last
+    with pytest.raises(MissingRunError, match=re.escape(f"{path}: key 'groups' appears twice in one object")):
+        load_results(sw)
+
+
+def test_sweep_dry_run_on_a_yaml_bomb_is_one_line(tmp_path: Path, monkeypatch) -> None:
+    from pipeline.sweep import cli as sweep_cli
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    (tmp_path / "params.yaml").write_text("a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [{', '.join(['*' + p] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi")))
+    result, text = invoke(sweep_cli.main, ["--dry-run"])
+    assert result.exit_code == 1 and "params.yaml: expands to more than 100,000 values" in text

@@ -280,7 +280,15 @@ def readme(check: bool = typer.Option(False, "--check", help="Only say which gen
         raise InputError(f"{path}: not found")
     values, sweep, meta = _load(reports)
     memory_file = reports / MEMORY_FILE
-    memory = pl.read_csv(memory_file) if memory_file.is_file() else None
+    memory = None
+    if memory_file.is_file():
+        try:
+            memory = pl.read_csv(memory_file, schema={"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64,
+                                                      "after": pl.String, "task": pl.String, "slots": pl.Int64})
+        except (pl.exceptions.ComputeError, pl.exceptions.SchemaError, OSError) as exc:
+            raise InputError(f"{memory_file}: not the memory table written by `aggregate` ({str(exc)[:60]})") from None
+        if memory.null_count().sum_horizontal().item() or (memory["slots"] < 0).any():
+            raise InputError(f"{memory_file}: empty cells or negative slot counts; rerun `dvc repro aggregate`")
     p = load_params(params)
     blocks = {"results": results_block(values, sweep, meta, memory, load_paper(PAPER_FILE)),
               "profiles": profiles_block(Path("."), p, sweep, meta.get("data") or {})}

@@ -172,9 +172,28 @@ def _read_json(path: Path, key: RunKey | None) -> dict[str, Any]:
         what = f"missing run ({key.describe()})" if key else "missing reference predictors' metrics"
         raise MissingRunError(f"{path}: {what}{how}")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text(), object_pairs_hook=_unique_keys)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise MissingRunError(f"{path}: not valid JSON ({str(exc)[:60]}){how}") from None
+    except _DuplicateKey as exc:
+        raise MissingRunError(f"{path}: key {exc.args[0]!r} appears twice in one object (which one counts?){how}") from None
+    if not isinstance(data, dict):
+        raise MissingRunError(f"{path}: expected a JSON object{how}")
+    return data
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object whose keys are all different (``json`` keeps the last of a repeated key silently)."""
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
 
 
 def _number(value: Any) -> bool:

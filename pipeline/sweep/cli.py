@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 
 from pipeline.errors import clean_errors
+from pipeline.params import load_params
 from pipeline.sweep.engine import Driver, read_gpu_settings, run_upstream
 from pipeline.sweep.stale import SweepError, load_stages, select, stale_names
 from pipeline.sweep.view import SweepView, failure_table
@@ -38,6 +39,8 @@ def main(
     try:
         if not (root / "dvc.yaml").is_file():
             raise SweepError(f"{root}: no dvc.yaml here; run the sweep in the repository's root")
+        if params.is_file():
+            load_params(params)  # bounded (a YAML bomb is one line here; DVC's own reading of it is not)
         specs, upstream = load_stages(root)
         stale = stale_names(root)
         if dry_run:
