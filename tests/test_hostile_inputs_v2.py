@@ -138,12 +138,19 @@ def test_impossible_acceleration_and_a_car_moving_against_its_heading(tmp_path: 
         read_tracks(csv_file(tmp_path, "b_val.csv", backwards))
 
 
-def test_valid_tracks_and_the_default_data_pass_the_motion_checks() -> None:
-    for split in ("train", "val"):
-        path = ROOT / "data" / "raw" / "simulated" / split / f"{LN}_{split}.csv"
-        if not path.is_file():
-            pytest.skip("default data not made (dvc repro simulate)")
-        read_tracks(path)
+def test_simulated_tracks_pass_the_motion_checks(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from pipeline.data.interaction import write_tracks
+    from pipeline.data.maps import load_scenario_map
+    from pipeline.sim.simulate import SimConfig, simulate_scenario
+
+    lmap = load_scenario_map(ROOT / "data" / "maps", LN)
+    splits = simulate_scenario(lmap, LN, 40, 5, seed=0, cfg=replace(SimConfig(), warmup_s=20.0))
+    for split, df in splits.items():
+        path = tmp_path / f"{LN}_{split}.csv"
+        write_tracks(df, path)
+        assert read_tracks(path, split=split).height == df.height  # nothing refused, nothing dropped
 
 
 # --------------------------------------------------------------------------- leaked test cases
@@ -316,10 +323,10 @@ def test_yaml_bombs_in_params_are_bounded(tmp_path: Path, text: str, expected: s
         load_params(path)
 
 
-def _params_with(tmp_path: Path, key: str, value) -> Path:
+def _params_with(tmp_path: Path, key: str, value, base: Path | None = None) -> Path:
     import yaml
 
-    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params = yaml.safe_load((base or ROOT / "params.yaml").read_text())
     node = params
     *parents, last = key.split(".")
     for k in parents:
@@ -343,7 +350,12 @@ def _params_with(tmp_path: Path, key: str, value) -> Path:
 def test_wrong_train_params_are_one_line_naming_the_file_and_key(tmp_path: Path, key: str, value, expected: str) -> None:
     from test_hostile_inputs import train_stage
 
+    from test_hostile_inputs import stream_files
+
+    stream_files(tmp_path / "samples", n_tasks=8)  # valid samples: the bad key is the only error
     params = _params_with(tmp_path, key, value)
+    if key != "data.samples_dir":
+        params = _params_with(tmp_path, "data.samples_dir", str(tmp_path / "samples"), base=params)
     out = [] if key == "train.runs_dir" else ["--out", str(tmp_path / "run")]  # --out replaces train.runs_dir
     result, text = invoke(train_stage.main, ["--params", str(params), "--method", "vanilla", "--seed", "0",
                                              "--buffer-size", "0", *out])
