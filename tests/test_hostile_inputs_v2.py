@@ -15,8 +15,8 @@ import polars as pl
 import pytest
 import torch
 from test_hostile_inputs import CHECKPOINT, LN, _preprocess, csv_file, fake_stream, invoke, on_ln, run_of, track
+from test_report import _reports, write_all
 from test_report import sweep as report_sweep
-from test_report import write_all
 from typer.testing import CliRunner
 
 from pipeline.data.interaction import InteractionFormatError, read_tracks, shared_cases, track_signatures
@@ -31,18 +31,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------- output paths
-
-
-def _reports(tmp_path: Path) -> Path:
-    """A reports/ directory as `aggregate` writes it (runs.csv, sweep.json) from hand-made runs."""
-    sw = report_sweep(tmp_path)
-    write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
-    results = load_results(sw)
-    reports = tmp_path / "reports"
-    reports.mkdir()
-    write_json(reports / "sweep.json", {**sw.to_json(), "train_samples": 800, "confidence": 0.95})
-    results.values.write_csv(reports / "runs.csv")
-    return reports
 
 
 def _tables(reports: Path, *args: str):

@@ -17,6 +17,7 @@ import polars as pl
 
 from pipeline.report.results import LABELS, Sweep
 from pipeline.report.stats import Interval, paired, t_interval
+from pipeline.report.tables import seeds
 from pipeline.tasks import GROUPS, TASKS
 
 #: The paper's headline figures (abstract, conclusion), as data/paper_results.json ``headline`` defines them.
@@ -25,7 +26,8 @@ HEADLINE_FDE = "fde_bwt_reduction_vs_vanilla_m_as_stated"
 
 
 def _unit(metric: str) -> str:
-    return "m" if metric.startswith("fde") else "%"
+    """Unit of a value (and of a difference) of ``metric``: m for FDE, points for MR (in %)."""
+    return "m" if metric.startswith("fde") else "points"
 
 
 def _num(value: float, metric: str) -> str:
@@ -34,17 +36,11 @@ def _num(value: float, metric: str) -> str:
 
 
 def _with_unit(value: float, metric: str) -> str:
-    return f"{_num(value, metric)} {'m' if metric.startswith('fde') else 'points' if 'bwt' in metric else '%'}"
+    return f"{_num(value, metric)} {'%' if metric.startswith('mr') and metric.endswith('avg') else _unit(metric)}"
 
 
 def _name(metric: str) -> str:
     return metric.replace("_2m", " 2 m").replace("_", "-").upper()
-
-
-def seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: str) -> dict[int, float]:
-    sel = values.filter((pl.col("method") == method) & (pl.col("buffer") == buffer) & (pl.col("group") == group)
-                        & (pl.col("metric") == metric))
-    return dict(zip(sel["seed"].to_list(), sel["value"].to_list()))
 
 
 def _mean(s: dict[int, float]) -> float:
@@ -57,7 +53,7 @@ def noise(iv: Interval, metric: str, confidence: float, what: str) -> str:
     if iv.n < 2:
         return f"{verdict} (one seed: no interval)"
     return (f"{verdict} (paired {confidence:.0%} interval of {what}: {_num(iv.lo, metric)} to "
-            f"{_num(iv.hi, metric)} {_unit(metric).replace('%', 'points')})")
+            f"{_num(iv.hi, metric)} {_unit(metric)})")
 
 
 @dataclass(frozen=True)
@@ -94,8 +90,7 @@ def _forgetting(values: pl.DataFrame, confidence: float, n_seeds: int) -> str:
     for metric in ("fde_bwt", "mr_bwt"):
         per = [seeds(values, "vanilla", 0, g, metric) for g in GROUPS]
         ivs = [t_interval(list(s.values()), confidence) for s in per]
-        parts.append(f"{_name(metric)} {' / '.join(_num(_mean(s), metric) for s in per)} "
-                     f"{'m' if metric.startswith('fde') else 'points'}")
+        parts.append(f"{_name(metric)} {' / '.join(_num(_mean(s), metric) for s in per)} {_unit(metric)}")
         above = [g for g, iv in zip(GROUPS, ivs) if iv.above_zero]
         everywhere &= len(above) == len(GROUPS)
         if len(above) == len(GROUPS):
@@ -108,7 +103,7 @@ def _forgetting(values: pl.DataFrame, confidence: float, n_seeds: int) -> str:
         narrow = min(zip(GROUPS, ivs), key=lambda gi: gi[1].lo)
         verdicts.append(f"for {_name(metric)} {where}" + (
             f" (narrowest: Group {narrow[0]}, {_num(narrow[1].lo, metric)} to {_num(narrow[1].hi, metric)} "
-            f"{'m' if metric.startswith('fde') else 'points'})"
+            f"{_unit(metric)})"
             if len(above) == len(GROUPS) else ""))
     lead = "Vanilla forgets" if everywhere else "Vanilla's forgetting"
     return (f"**{lead}**: {parts[0]} and {parts[1]} in Groups {'–'.join((next(iter(GROUPS)), list(GROUPS)[-1]))}; "
@@ -133,10 +128,14 @@ def _learns(values: pl.DataFrame, confidence: float) -> str | None:
             f"noise {every}.")
 
 
-def _ranking(values: pl.DataFrame, methods: Sequence[str], buffer: int, group: str, metric: str,
-             confidence: float) -> str:
-    """Best of ``methods`` at ``buffer`` against the runner-up, with the verdict."""
-    ranked = sorted(((m, seeds(values, m, buffer, group, metric)) for m in methods), key=lambda ms: _mean(ms[1]))
+def _ranked(values: pl.DataFrame, methods: Sequence[str], buffer: int, group: str,
+            metric: str) -> list[tuple[str, dict[int, float]]]:
+    """``(method, per-seed values)`` of ``methods`` at ``buffer``, lowest mean first."""
+    return sorted(((m, seeds(values, m, buffer, group, metric)) for m in methods), key=lambda ms: _mean(ms[1]))
+
+
+def _ranking(ranked: list[tuple[str, dict[int, float]]], metric: str, confidence: float) -> str:
+    """The best of ``ranked`` (:func:`_ranked`) against the runner-up, with the verdict."""
     if len(ranked) < 2:
         return f"{LABELS[ranked[0][0]]} is the only replay method"
     (best, b), (second, r) = ranked[0], ranked[1]
@@ -148,17 +147,16 @@ def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
     group, out = list(GROUPS)[-1], []
     for metric in ("fde_bwt", "mr_bwt"):
         van = seeds(values, "vanilla", 0, group, metric)
-        listed = ", ".join(f"{LABELS[m]} {_num(_mean(seeds(values, m, sweep.main_buffer, group, metric)), metric)}"
-                           for m in sorted(sweep.methods,
-                                           key=lambda m: _mean(seeds(values, m, sweep.main_buffer, group, metric))))
-        below = [m for m in sweep.methods if paired(van, seeds(values, m, sweep.main_buffer, group, metric),
-                                                     confidence).below_zero]
+        ranked = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)
+        listed = ", ".join(f"{LABELS[m]} {_num(_mean(s), metric)}" for m, s in ranked)
+        per = dict(ranked)
+        below = [m for m in sweep.methods if paired(van, per[m], confidence).below_zero]
         within = [m for m in sweep.methods if m not in below]
         vs = (f"below Vanilla's beyond seed noise: {', '.join(LABELS[m] for m in below) or 'none'}"
               + (f"; within seed noise of it: {', '.join(LABELS[m] for m in within)}" if within else ""))
-        out.append(f"{_name(metric)} {listed} {_unit(metric).replace('%', 'points')} against Vanilla's "
+        out.append(f"{_name(metric)} {listed} {_unit(metric)} against Vanilla's "
                    f"{_with_unit(_mean(van), metric)}: "
-                   f"{_ranking(values, sweep.methods, sweep.main_buffer, group, metric, confidence)}; {vs}")
+                   f"{_ranking(ranked, metric, confidence)}; {vs}")
     return f"**Replay** (Group {group}, buffer {sweep.main_buffer}): " + ". ".join(out) + "."
 
 
@@ -167,7 +165,7 @@ def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
     for metric in ("fde_bwt", "mr_bwt"):
         cells = []
         for b in sweep.buffer_sizes:
-            ranked = sorted(((m, seeds(values, m, b, group, metric)) for m in sweep.methods), key=lambda ms: _mean(ms[1]))
+            ranked = _ranked(values, sweep.methods, b, group, metric)
             (best, s1) = ranked[0]
             if len(ranked) < 2:
                 cells.append(f"{b}: {LABELS[best]} ({_num(_mean(s1), metric)}; the only replay method)")
@@ -186,8 +184,7 @@ def _extra(values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
         parts = []
         for metric in ("fde_avg", "fde_bwt"):
             e = seeds(values, extra, sweep.main_buffer, group, metric)
-            best = min(sweep.methods, key=lambda m: _mean(seeds(values, m, sweep.main_buffer, group, metric)))
-            b = seeds(values, best, sweep.main_buffer, group, metric)
+            best, b = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)[0]
             text = (f"{_name(metric)} {_with_unit(_mean(e), metric)} against {LABELS[best]}'s "
                     f"{_num(_mean(b), metric)} (the lowest of the main rows): "
                     + noise(paired(b, e, confidence), metric, confidence, f"{LABELS[extra]} − {LABELS[best]}"))

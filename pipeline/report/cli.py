@@ -20,7 +20,16 @@ from rich.table import Table as RichTable
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path
 from pipeline.report.claims import HEADLINE_FDE, HEADLINE_MR, headline, paper_headline
-from pipeline.report.results import LABELS, MEMORY_FILE, METRICS, PAPER_FILE, Sweep, load_paper
+from pipeline.report.results import (
+    LABELS,
+    MEMORY_FILE,
+    MEMORY_SCHEMA,
+    METRICS,
+    PAPER_FILE,
+    VALUES_SCHEMA,
+    Sweep,
+    load_paper,
+)
 from pipeline.report.tables import (
     GROUP_TABLES,
     Cell,
@@ -82,8 +91,7 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{sweep_file}: not a sweep description written by `aggregate` ({str(exc)[:60]})") from None
     try:
-        values = pl.read_csv(runs, schema={"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64,
-                                           "group": pl.String, "metric": pl.String, "value": pl.Float64})
+        values = pl.read_csv(runs, schema=VALUES_SCHEMA)
     except (pl.exceptions.ComputeError, pl.exceptions.SchemaError, OSError) as exc:
         raise InputError(f"{runs}: not the per-seed table written by `aggregate` ({str(exc)[:60]})") from None
     cells = pl.any_horizontal(pl.col("method", "buffer", "seed", "group", "metric", "value").is_null())
@@ -283,8 +291,7 @@ def readme(check: bool = typer.Option(False, "--check", help="Only say which gen
     memory = None
     if memory_file.is_file():
         try:
-            memory = pl.read_csv(memory_file, schema={"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64,
-                                                      "after": pl.String, "task": pl.String, "slots": pl.Int64})
+            memory = pl.read_csv(memory_file, schema=MEMORY_SCHEMA)
         except (pl.exceptions.ComputeError, pl.exceptions.SchemaError, OSError) as exc:
             raise InputError(f"{memory_file}: not the memory table written by `aggregate` ({str(exc)[:60]})") from None
         if memory.null_count().sum_horizontal().item() or (memory["slots"] < 0).any():

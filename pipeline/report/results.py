@@ -37,8 +37,13 @@ LABELS: dict[str, str] = {
 }
 METRICS: tuple[str, ...] = ("fde_avg", "fde_bwt", "mr_avg", "mr_bwt", "mr_2m_avg", "mr_2m_bwt")
 REFERENCE_FILE = Path("reference") / "metrics.json"
-#: reports/memory.csv: per run, memory slots per task after each task (method, buffer, seed, after, task, slots).
+#: reports/memory.csv: per run, memory slots per task after each task.
 MEMORY_FILE = "memory.csv"
+#: Columns of :attr:`Results.values` (reports/runs.csv) and of :attr:`Results.composition` (reports/memory.csv).
+VALUES_SCHEMA = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "group": pl.String, "metric": pl.String,
+                 "value": pl.Float64}
+MEMORY_SCHEMA = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "after": pl.String, "task": pl.String,
+                 "slots": pl.Int64}
 #: The paper's published tables, Table I's counts and headline numbers (ships with the project).
 PAPER_FILE = Path("data/paper_results.json")
 
@@ -330,12 +335,8 @@ def load_results(sweep: Sweep) -> Results:
                 for suffix, value in (("avg", avg), ("bwt", 0.0)):
                     rows.append({"method": name, "buffer": 0, "seed": -1, "group": group,
                                  "metric": f"{metric}_{suffix}", "value": value})
-    schema = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "group": pl.String, "metric": pl.String,
-              "value": pl.Float64}
-    comp_schema = {"method": pl.String, "buffer": pl.Int64, "seed": pl.Int64, "after": pl.String, "task": pl.String,
-                   "slots": pl.Int64}
     counts = ref.get("train_samples", {})
     if not isinstance(counts, dict) or any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in counts.values()):
         raise MissingRunError(f"{ref_path}: 'train_samples' must map each task to a count >= 0")
-    return Results(sweep, pl.DataFrame(rows, schema=schema), matrices, pl.DataFrame(comp, schema=comp_schema), reference,
+    return Results(sweep, pl.DataFrame(rows, schema=VALUES_SCHEMA), matrices, pl.DataFrame(comp, schema=MEMORY_SCHEMA), reference,
                    counts)

@@ -16,7 +16,6 @@ is a guide, not an exact test.
 from __future__ import annotations
 
 import json
-import math
 import re
 import subprocess
 from dataclasses import dataclass

@@ -101,7 +101,7 @@ def mark_best(sections: list[list[Row]], candidates: set[str], confidence: float
             best[0].significant = beyond_noise(best[0].seeds, ranked[1].seeds, confidence)
 
 
-def _seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: str) -> dict[int, float]:
+def seeds(values: pl.DataFrame, method: str, buffer: int, group: str, metric: str) -> dict[int, float]:
     sel = values.filter(
         (pl.col("method") == method) & (pl.col("buffer") == buffer) & (pl.col("group") == group) & (pl.col("metric") == metric)
     )
@@ -125,7 +125,7 @@ def group_table(key: str, values: pl.DataFrame, sweep: Sweep, confidence: float,
 
     def row(method: str) -> Row:
         buffer = sweep.buffer_of(method) if method not in REFERENCE_METHODS else 0
-        cells = [summarise(_seeds(values, method, buffer, g, m)) for g, m in cols]
+        cells = [summarise(seeds(values, method, buffer, g, m)) for g, m in cols]
         return Row(method, LABELS.get(method, method), cells)
 
     sections = [[row(m) for m in sweep.table_methods], [row(m) for m in sweep.extra_methods]]
@@ -142,7 +142,7 @@ def buffer_table(values: pl.DataFrame, sweep: Sweep, confidence: float, train_sa
                  metric: str = "fde_bwt", group: str = "IV") -> Table:
     """Table IV: Group IV BWT of the replay methods by buffer size, with the buffer-to-data ratio."""
     rows = [
-        Row(m, LABELS.get(m, m), [summarise(_seeds(values, m, b, group, metric)) for b in sweep.buffer_sizes])
+        Row(m, LABELS.get(m, m), [summarise(seeds(values, m, b, group, metric)) for b in sweep.buffer_sizes])
         for m in sweep.methods
     ]
     mark_best([rows], set(sweep.methods), confidence)

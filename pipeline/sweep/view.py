@@ -30,15 +30,23 @@ def _read(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def run_wall_s(run_dir: Path) -> float | None:
-    """Total recorded wall time (train + eval, every unit) of a finished run, from its timing.json."""
+def run_seconds(run_dir: Path) -> tuple[float, float] | None:
+    """Recorded (train, eval) wall seconds, summed over every unit, of a run from its timing.json; None when
+    there is none or it is not of that shape."""
     info = _read(run_dir / "timing.json")
     units = info.get("wall_time_s") if isinstance(info, dict) else None
     try:
-        total = sum(float(u.get("train_s", 0.0)) + float(u.get("eval_s", 0.0)) for u in units or [])
+        train = sum(float(u.get("train_s", 0.0)) for u in units or [])
+        evaluate = sum(float(u.get("eval_s", 0.0)) for u in units or [])
     except (AttributeError, TypeError, ValueError):  # a hand-edited or foreign file: no time shown, no crash
         return None
-    return total if units and math.isfinite(total) else None
+    return (train, evaluate) if units and math.isfinite(train + evaluate) else None
+
+
+def run_wall_s(run_dir: Path) -> float | None:
+    """Total recorded wall time (train + eval, every unit) of a finished run, from its timing.json."""
+    seconds = run_seconds(run_dir)
+    return None if seconds is None else sum(seconds)
 
 
 def task_reached(run_dir: Path) -> int:
