@@ -164,10 +164,10 @@ stages:
     outs:
       - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/snapshots
 
-  # Vanilla (fine-tuning, the lower bound) and Joint (the upper bound): no memory, once per seed.
+  # Methods without memory (params.yaml sweep.memory_free: Vanilla, Joint and the regularisation rows), once per seed.
   train-nomem:
     matrix:
-      method: [vanilla, joint]
+      method: ${sweep.memory_free}
       seed: ${sweep.seeds}
     cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size 0 --seed ${item.seed} --restart-stale
     deps: *train_deps

@@ -59,7 +59,8 @@ train:
   threads: 1                # torch CPU threads, fixed so CPU results are reproducible; 2 threads on a busy 2-core machine are ~25x slower
 
 methods:
-  # Each method's own settings; a run stage depends on its method's entry only (editing der reruns der's runs).
+  # Each method's own settings (exactly those its learner declares: `h2c-report methods`); a run stage depends on
+  # its method's entry only (editing der reruns der's runs).
   # alpha: weight of the replay term (DER: logit MSE; H2C: separation-buffer replay); beta: DER++'s replayed
   # task loss, H2C's completion-buffer replay; compare: B, memory samples each new sample's gradient is
   # compared with (GSS, H2C); replay_batch: memory samples replayed per step (A-GEM: the reference sample).
@@ -73,6 +74,8 @@ methods:
   h2c: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
   h2c_sp_only: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
   h2c_cp_only: {alpha: 1.0, beta: 1.0, compare: 8, replay_batch: 8}
+  ewc: {penalty: 100.0, gamma: 1.0}  # online EWC: penalty (lambda) / 2 * sum F (theta - theta*)^2; gamma: Fisher decay
+  lwf: {alpha: 1.0}                  # LwF: alpha * logit MSE to the model frozen at the last task end
 
 sweep:
   # Which runs the reports need; dvc.yaml makes one train stage per combination.
@@ -81,7 +84,9 @@ sweep:
   methods: [agem, der, gss, h2c]          # at main_buffer, and at every size of buffer_sizes (Table IV, Fig. 9)
   buffer_sizes: [100, 200, 400]           # Table IV / Fig. 9; must include main_buffer
   extra_methods: [er]       # extra table rows (below a rule), at main_buffer; paper profile: er, derpp, h2c_sp_only, h2c_cp_only
-  # vanilla and joint (no memory) run once per seed; their run directory is bs0.
+  # Methods without memory run once per seed (run directory bs0): vanilla and joint frame the tables (always run),
+  # any other is an extra row. `h2c-report methods` lists every registered method and whether it has memory.
+  memory_free: [vanilla, joint, ewc, lwf]
 
 model:
   # Heatmap predictor (pipeline/train/model.py); read by ModelConfig.from_params. Loss/decoding constants of the

@@ -169,6 +169,11 @@ def check_runs_dir(params: dict[str, Any], source: str = "params.yaml") -> Path:
     return path
 
 
+def run_dir(runs_dir: str | Path, method: str, buffer_size: int, seed: int) -> Path:
+    """A run's directory: ``<train.runs_dir>/<method>/bs<buffer>/seed<seed>`` (dvc.yaml's train outputs)."""
+    return Path(runs_dir) / method / f"bs{buffer_size}" / f"seed{seed}"
+
+
 def params_hash(section: Any) -> str:
     """sha256 of the canonical JSON of ``section`` (key order does not matter)."""
     blob = json.dumps(section, sort_keys=True, separators=(",", ":"), default=str)

@@ -9,3 +9,4 @@ sweep:
   methods: [agem, der, gss, h2c]
   buffer_sizes: [100, 200, 400]
   extra_methods: [er]
+  memory_free: [vanilla, joint, ewc, lwf]

@@ -11,3 +11,4 @@ sweep:
   methods: [agem, der, gss, h2c]
   buffer_sizes: [500, 1000, 2000, 4000]
   extra_methods: [er, derpp, h2c_sp_only, h2c_cp_only]
+  memory_free: [vanilla, joint, ewc, lwf]

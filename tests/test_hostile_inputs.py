@@ -3,6 +3,7 @@ line naming the file, row, column or key and what was expected; nothing executes
 no silently wrong numbers, nothing overwritten or mixed."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -21,6 +22,7 @@ import yaml
 from typer.testing import CliRunner
 
 from h2c.interface import Batch
+from tiny_pipeline import tiny_settings
 from pipeline.data.interaction import InteractionFormatError, read_tracks, write_tracks
 from pipeline.data.loader import SampleFileError, fingerprint, load_samples
 from pipeline.data.maps import MapError, load_map
@@ -34,11 +36,10 @@ from pipeline.stages import preprocess as preprocess_stage
 from pipeline.stages import simulate as simulate_stage
 from pipeline.stages import train as train_stage
 from pipeline.tasks import TASKS
-from pipeline.train.learners import METHODS
+from pipeline.train.learners import methods
 from pipeline.train.model import HeatmapPredictor, ModelConfig
 from pipeline.train.run import (
     CHECKPOINT,
-    JOINT,
     TEST_OFFSET,
     NonFiniteError,
     Run,
@@ -53,8 +54,7 @@ from pipeline.train.run import (
 ROOT = Path(__file__).resolve().parents[1]
 MAPS = ROOT / "data" / "maps"
 LN = "DR_CHN_Roundabout_LN"
-CFG = TrainConfig(lr=1e-3, batch_size=4, epochs_per_task=1, alpha=1.0, beta=1.0, compare=2, replay_batch=2,
-                  device="cpu", eval_batch_size=8, threads=1)
+CFG = TrainConfig(lr=1e-3, batch_size=4, epochs_per_task=1, device="cpu", eval_batch_size=8, threads=1)
 MODEL = ModelConfig(channels=4, depth=1, agent_hidden=8, groups=2)
 PRE = {"raster_resolution": 2.0, "max_agents": 3, "max_targets_per_case": 8, "seed": 0}
 C = 2
@@ -137,8 +137,9 @@ def fake_stream(n_tasks: int = 1, n_train: int = 8, n_test: int = 4) -> list[Tas
 
 
 def run_of(out: Path, stream: list[TaskData], method: str = "der", **kw) -> Run:
-    buffer = 0 if method in ("vanilla", JOINT) else 4
-    return Run(method, 0, buffer, stream, CFG, out, lambda: HeatmapPredictor(MODEL, C), progress=False, **kw)
+    buffer = 4 if methods()[method].memory else 0
+    cfg = dataclasses.replace(CFG, settings=tiny_settings(method))
+    return Run(method, 0, buffer, stream, cfg, out, lambda: HeatmapPredictor(MODEL, C), progress=False, **kw)
 
 
 def invoke(main, args: list[str]):
@@ -198,7 +199,7 @@ def test_malicious_checkpoint_runs_no_code_and_is_a_clean_error(tmp_path: Path, 
     assert not (out / CHECKPOINT).exists() and (out / "checkpoint.pt.corrupt").exists()
 
 
-@pytest.mark.parametrize("method", [*METHODS, JOINT])
+@pytest.mark.parametrize("method", list(methods()))
 def test_real_checkpoints_of_every_method_load_weights_only(tmp_path: Path, method: str) -> None:
     run_of(tmp_path, fake_stream(1), method).execute()
     state = torch.load(tmp_path / CHECKPOINT, map_location="cpu", weights_only=True)

@@ -212,7 +212,7 @@ def test_a_method_listed_twice_is_refused(tmp_path: Path) -> None:
     from pipeline.report.results import Sweep
 
     params = {"sweep": {"seeds": [0], "main_buffer": 10, "methods": ["der", "der"], "buffer_sizes": [10],
-                        "extra_methods": []}, "train": {"runs_dir": "runs"}}
+                        "extra_methods": [], "memory_free": ["vanilla", "joint"]}, "train": {"runs_dir": "runs"}}
     with pytest.raises(ParamsError, match=r"sweep.methods lists der twice"):
         Sweep.from_params(params)
 

@@ -11,7 +11,8 @@ from torch import Tensor, nn
 from h2c.grads import flat_grad
 from h2c.interface import Batch, concat
 from h2c.loss import LOGITS_INIT
-from pipeline.train.learners import METHODS, make_learner
+from tiny_pipeline import tiny_settings
+from pipeline.train.learners import make_learner, methods
 from pipeline.train.learners.agem import AGEM, project
 from pipeline.train.learners.der import DER
 
@@ -42,11 +43,15 @@ def make_batch(n: int, start: int, sign: float = 1.0, seed: int = 0) -> Batch:
     }
 
 
-def build(method: str, buffer_size: int = 16, seed: int = 0, **kw: object):
+METHODS = list(methods())
+WITH_MEMORY = [m for m in METHODS if methods()[m].memory]
+
+
+def build(method: str, buffer_size: int = 16, seed: int = 0, lr: float = 1e-2, **settings: float):
+    """``method``'s learner on :class:`TinyModel`; ``settings`` replace the tiny defaults of those it declares."""
     torch.manual_seed(seed)
-    args = {"lr": 1e-2, "generator": torch.Generator().manual_seed(seed), "buffer_size": buffer_size,
-            "alpha": 1.0, "beta": 1.0, "replay_batch": 4, "compare": 4, **kw}
-    return make_learner(method, TinyModel(), tiny_loss, **args)
+    return make_learner(method, TinyModel(), tiny_loss, lr=lr, generator=torch.Generator().manual_seed(seed),
+                        buffer_size=buffer_size, settings=tiny_settings(method, **({"replay_batch": 4, "compare": 4} | settings)))
 
 
 # -- factory ----------------------------------------------------------------------------------------
@@ -59,7 +64,7 @@ def test_every_method_trains_and_reports_memory(method: str) -> None:
     learner.end_task(make_batch(20, 100))
     ids = learner.memory_sample_ids()
     assert ids.dtype == torch.long
-    if method == "vanilla":
+    if not methods()[method].memory:
         assert ids.numel() == 0
     else:
         assert 0 < ids.numel() <= 16
@@ -67,18 +72,27 @@ def test_every_method_trains_and_reports_memory(method: str) -> None:
 
 
 def test_unknown_method_lists_known_ones() -> None:
-    with pytest.raises(ValueError, match=r"unknown method 'ewc'.*vanilla.*agem.*h2c_cp_only"):
-        build("ewc")
+    with pytest.raises(ValueError, match=r"unknown method 'ewcc' \(did you mean 'ewc'\?\); known methods: agem.*h2c_cp_only"):
+        make_learner("ewcc", TinyModel(), tiny_loss, lr=0.1, generator=torch.Generator(), buffer_size=4, settings={})
 
 
-@pytest.mark.parametrize("method", [m for m in METHODS if m != "vanilla"])
+@pytest.mark.parametrize("method", WITH_MEMORY)
 def test_zero_buffer_is_an_error_for_replay_methods(method: str) -> None:
     with pytest.raises(ValueError, match=rf"{method}.*buffer_size.*0"):
         build(method, buffer_size=0)
 
 
-def test_zero_buffer_is_fine_for_vanilla() -> None:
-    build("vanilla", buffer_size=0).observe(make_batch(4, 0))
+@pytest.mark.parametrize("method", [m for m in METHODS if m not in WITH_MEMORY])
+def test_zero_buffer_is_fine_for_memory_free_methods(method: str) -> None:
+    build(method, buffer_size=0).observe(make_batch(4, 0))
+
+
+def test_settings_other_than_the_declared_ones_are_errors() -> None:
+    args = {"lr": 0.1, "generator": torch.Generator(), "buffer_size": 4}
+    with pytest.raises(ValueError, match=r"method 'der' takes the settings alpha, replay_batch, got alpha"):
+        make_learner("der", TinyModel(), tiny_loss, settings={"alpha": 1.0}, **args)
+    with pytest.raises(ValueError, match=r"method 'ewc' needs gamma a number >= 0 and <= 1, got 1.5"):
+        make_learner("ewc", TinyModel(), tiny_loss, settings={"penalty": 1.0, "gamma": 1.5}, **args)
 
 
 @pytest.mark.parametrize("key", ["replay_batch", "compare"])
@@ -108,7 +122,7 @@ def test_learners_only_see_the_batch_keys(method: str, monkeypatch: pytest.Monke
 
 
 def test_state_dict_round_trip_gives_identical_continuation() -> None:
-    for method in ("der", "agem", "gss", "h2c"):
+    for method in ("der", "agem", "gss", "h2c", "ewc", "lwf"):
         a = build(method, seed=3)
         for step in range(5):
             a.observe(make_batch(4, 4 * step))

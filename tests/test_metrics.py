@@ -95,16 +95,16 @@ def test_avg_bwt_by_hand() -> None:
 def test_group_summary_units() -> None:
     R_fde = hand_matrix()
     R_mr = hand_matrix() / 10  # fractions
-    out = group_summary(R_fde, R_mr, groups={"A": 2, "B": 3})
+    out = group_summary({"R_FDE": R_fde, "R_MR": R_mr}, groups={"A": 2, "B": 3})
     assert out["A"] == pytest.approx({"fde_avg": 1.75, "fde_bwt": 1.0, "mr_avg": 17.5, "mr_bwt": 10.0})
     assert out["B"]["mr_bwt"] == pytest.approx(15.0)
     assert out["B"]["mr_avg"] == pytest.approx(20.0)
-    with_2m = group_summary(R_fde, R_mr, groups={"A": 2}, R_mr_2m=R_mr / 2)
+    with_2m = group_summary({"R_FDE": R_fde, "R_MR": R_mr, "R_MR2m": R_mr / 2}, groups={"A": 2})
     assert with_2m["A"]["mr_2m_avg"] == pytest.approx(8.75) and with_2m["A"]["mr_2m_bwt"] == pytest.approx(5.0)
-    full = group_summary(empty_result_matrix(), empty_result_matrix())
+    full = group_summary({"R_FDE": empty_result_matrix(), "R_MR": empty_result_matrix()})
     assert list(full) == ["I", "II", "III", "IV"]
     with pytest.raises(ValueError):
-        group_summary(R_fde, R_mr)  # group I needs 5 tasks
+        group_summary({"R_FDE": R_fde, "R_MR": R_mr})  # group I needs 5 tasks
 
 
 @settings(max_examples=30, deadline=None)

@@ -13,6 +13,8 @@ from pipeline.data.frames import local_to_world
 from pipeline.data.maps import load_map
 from pipeline.data.raster import (
     BOUNDARY_DASHED,
+    N_ANGLE_BINS,
+    N_MAG_LEVELS,
     BOUNDARY_SOLID,
     CHANNEL_NAMES,
     DRIVABLE,
@@ -186,6 +188,8 @@ def test_crop_matches_pointwise_reference(ma_world: WorldRaster, u: float, v: fl
     d = ma_world.direction.reshape(-1, 2)[idx[same]].astype(np.float64)
     ref_cos = 128 + 127 * (d[:, 0] * np.cos(psi) + d[:, 1] * np.sin(psi))
     ref_sin = 128 + 127 * (d[:, 1] * np.cos(psi) - d[:, 0] * np.sin(psi))
-    # Quantised direction (magnitude levels 1/14 apart, 1024 angle bins): a few uint8 steps.
-    assert np.abs(patch[LANE_DIR_COS][same] - ref_cos).max(initial=0) <= 5
-    assert np.abs(patch[LANE_DIR_SIN][same] - ref_sin).max(initial=0) <= 5
+    # Quantised direction: half a magnitude level, half a world angle bin and half a heading bin, then the uint8
+    # rounding (127/28 + 127 * 2 pi/1024 + 0.5 = 5.8 steps).
+    bound = 127 * (0.5 / (N_MAG_LEVELS - 1) + 2 * np.pi / N_ANGLE_BINS) + 0.5
+    assert np.abs(patch[LANE_DIR_COS][same] - ref_cos).max(initial=0) <= bound
+    assert np.abs(patch[LANE_DIR_SIN][same] - ref_sin).max(initial=0) <= bound

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import yaml
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -22,16 +23,19 @@ from pipeline.report.results import MissingRunError, RunKey, Sweep, load_results
 from pipeline.report.tables import beyond_noise, buffer_table, group_table, summarise, to_csv, to_latex, to_markdown
 from pipeline.report.aggregate import metrics_json, write_plots
 from pipeline.tasks import GROUPS, TASKS
-from pipeline.train.metrics import group_summary
+from pipeline.metric import declared
+from pipeline.train.metrics import FDE, MISS_RATE, group_summary
 from pipeline.train.reference import constant_turn_rate_and_acceleration, constant_velocity, evaluate_reference
 
+ROOT = Path(__file__).resolve().parents[1]
 N = len(TASKS)
 SHORTS = [t.short for t in TASKS]
 
 
 def sweep(tmp_path: Path, seeds: tuple[int, ...] = (0, 1, 2)) -> Sweep:
     return Sweep(seeds=seeds, main_buffer=10, methods=("der", "h2c"), buffer_sizes=(10, 20), extra_methods=("er",),
-                 runs_dir=tmp_path / "runs")
+                 runs_dir=tmp_path / "runs", labels={m: m.upper() for m in ("vanilla", "der", "h2c", "er", "joint", "cv")},
+                 metrics=declared())
 
 
 def matrix(diag: float, forget: float) -> np.ndarray:
@@ -47,7 +51,7 @@ def write_run(sw: Sweep, key: RunKey, R_fde: np.ndarray, R_mr: np.ndarray, rows:
     rows = list(range(N)) if rows is None else rows
     out = sw.run_dir(key)
     done = {g: n for g, n in GROUPS.items() if n - 1 in rows}
-    groups = group_summary(R_fde, R_mr, done, R_mr) if done else {}
+    groups = group_summary({"R_FDE": R_fde, "R_MR": R_mr, "R_MR2m": R_mr}, done) if done else {}
     if key.method == "joint":
         for g in groups.values():
             for k in list(g):
@@ -124,7 +128,7 @@ def test_best_is_marked_and_significance_only_when_beyond_noise(tmp_path: Path) 
     sw = sweep(tmp_path)
     # h2c clearly best: it forgets least, consistently on every seed
     write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
-    table = group_table("II", load_results(sw).values, sw, 0.95)
+    table = group_table(FDE, load_results(sw).values, sw, 0.95)
     main, extra, refs = table.sections
     assert [r.method for r in main] == ["vanilla", "der", "h2c", "joint"] and [r.method for r in extra] == ["er"]
     assert [r.method for r in refs] == ["cv"]
@@ -136,7 +140,7 @@ def test_best_is_marked_and_significance_only_when_beyond_noise(tmp_path: Path) 
     # now h2c and der are within seed noise of each other: best marked, no dagger
     sw2 = sweep(tmp_path / "b")
     write_all(sw2, {"vanilla": 0.5, "der": 0.1, "h2c": 0.1, "joint": 0.0, "er": 0.4}, noise=0.3)
-    table2 = group_table("II", load_results(sw2).values, sw2, 0.95)
+    table2 = group_table(FDE, load_results(sw2).values, sw2, 0.95)
     marked = [c for s in table2.sections for r in s for c in r.cells if c.best]
     assert marked and not any(c.significant for c in marked)
 
@@ -145,8 +149,8 @@ def test_renderers_markdown_latex_csv(tmp_path: Path) -> None:
     sw = sweep(tmp_path)
     write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
     values = load_results(sw).values
-    tables = [group_table("II", values, sw, 0.95), group_table("III", values, sw, 0.95),
-              buffer_table(values, sw, 0.95, train_samples=800)]
+    tables = [group_table(FDE, values, sw, 0.95), group_table(MISS_RATE, values, sw, 0.95),
+              buffer_table(values, sw, 0.95, train_samples=800, metric=FDE)]
     md = to_markdown(tables[0])
     lines = [ln for ln in md.splitlines() if ln.startswith("|")]
     widths = {ln.count("|") for ln in lines}
@@ -170,12 +174,26 @@ def test_renderers_markdown_latex_csv(tmp_path: Path) -> None:
     assert float(cell["mean"]) == ref.mean and int(cell["n"]) == 3 and cell["best"] == "True"
 
 
-def test_missing_and_incomplete_runs_are_named(tmp_path: Path) -> None:
+def test_missing_and_incomplete_runs_are_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The command that makes a missing run names its stage as DVC's own index has it (a main row, an extra row)."""
     sw = sweep(tmp_path)
     write_all(sw, {})
+    shutil.copy(ROOT / "dvc.yaml", tmp_path)
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params["train"]["runs_dir"] = "runs"
+    params["sweep"] |= {"seeds": list(sw.seeds), "main_buffer": sw.main_buffer, "methods": list(sw.methods),
+                        "buffer_sizes": list(sw.buffer_sizes), "extra_methods": list(sw.extra_methods)}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    subprocess.run(["dvc", "init", "--no-scm", "-q"], cwd=tmp_path, check=True)
+    monkeypatch.chdir(tmp_path)
     (sw.run_dir(RunKey("h2c", 20, 1)) / "metrics.json").unlink()
     with pytest.raises(MissingRunError, match=r"missing run \(method h2c, seed 1, buffer 20\); make it with `dvc repro train@h2c-20-1`"):
         load_results(sw)
+    write_run(sw, RunKey("h2c", 20, 1), matrix(1, 0), matrix(0.1, 0))
+    (sw.run_dir(RunKey("er", 10, 2)) / "metrics.json").unlink()
+    with pytest.raises(MissingRunError, match=r"missing run \(method er, seed 2, buffer 10\); make it with `dvc repro train-extra@er-2`"):
+        load_results(sw)
+    write_run(sw, RunKey("er", 10, 2), matrix(1, 0), matrix(0.1, 0))
     write_run(sw, RunKey("h2c", 20, 1), matrix(1, 0), matrix(0.1, 0), rows=[0, 1, 2, 3, 4])
     with pytest.raises(MissingRunError, match=r"incomplete run \(method h2c, seed 1, buffer 20\): 5 of 8 tasks done, groups II, III, IV"):
         load_results(sw)

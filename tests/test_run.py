@@ -16,6 +16,7 @@ import yaml
 from typer.testing import CliRunner
 
 from h2c.interface import Batch, Learner
+from tiny_pipeline import tiny_settings
 from pipeline.data.loader import BATCH_KEYS
 from pipeline.train.model import HeatmapPredictor, ModelConfig
 from pipeline.train.run import (
@@ -34,10 +35,7 @@ from pipeline.data.samples import META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSI
 from pipeline.stages import train as train_stage
 from pipeline.tasks import TASKS
 
-CFG = TrainConfig(
-    lr=1e-3, batch_size=4, epochs_per_task=1, alpha=1.0, beta=1.0, compare=2, replay_batch=2,
-    device="cpu", eval_batch_size=8, threads=1,
-)
+CFG = TrainConfig(lr=1e-3, batch_size=4, epochs_per_task=1, device="cpu", eval_batch_size=8, threads=1)
 MODEL = ModelConfig(channels=4, depth=1, agent_hidden=8, groups=2)
 C, H, W, A = 2, 12, 8, 3
 
@@ -65,7 +63,8 @@ def fake_stream(n_tasks: int = 2, n_train: int = 12, n_test: int = 5) -> list[Ta
 
 
 def make_run(out: Path, method: str = "der", seed: int = 0, buffer_size: int = 6, stream: list[TaskData] | None = None) -> Run:
-    return Run(method, seed, buffer_size, stream if stream is not None else fake_stream(), CFG, out,
+    cfg = dataclasses.replace(CFG, settings=tiny_settings(method))
+    return Run(method, seed, buffer_size, stream if stream is not None else fake_stream(), cfg, out,
                lambda: HeatmapPredictor(MODEL, C), progress=False)
 
 
@@ -234,12 +233,12 @@ def test_joint_trains_per_group_and_fills_only_the_last_row(tmp_path: Path) -> N
 
 
 def test_unknown_method_and_empty_buffer_are_clear_errors() -> None:
-    with pytest.raises(ValueError, match=r"unknown method 'ewc'; known methods: .*agem.*joint"):
-        check_method("ewc", 500)
+    with pytest.raises(ValueError, match=r"unknown method 'icarl'; known methods: .*agem.*joint"):
+        check_method("icarl", 500)
     with pytest.raises(ValueError, match=r"'der'.*buffer size must be positive, got 0"):
         check_method("der", 0)
-    check_method("vanilla", 0)
-    check_method("joint", 0)
+    for method in ("vanilla", "joint", "ewc", "lwf"):
+        check_method(method, 0)
 
 
 def test_missing_sample_file_names_path_and_fix(tmp_path: Path) -> None:
@@ -250,9 +249,9 @@ def test_missing_sample_file_names_path_and_fix(tmp_path: Path) -> None:
 def test_stage_reports_errors_in_one_line(tmp_path: Path) -> None:
     app = typer.Typer()
     app.command()(train_stage.main)
-    result = CliRunner().invoke(app, ["--method", "ewc", "--seed", "0", "--buffer-size", "500"])
+    result = CliRunner().invoke(app, ["--method", "icarl", "--seed", "0", "--buffer-size", "500"])
     assert result.exit_code == 1
-    assert "unknown method 'ewc'" in result.output and "Traceback" not in result.output
+    assert "unknown method 'icarl'" in result.output and "Traceback" not in result.output
     result = CliRunner().invoke(app, ["--params", str(tmp_path / "none.yaml"), "--method", "der", "--seed", "0", "--buffer-size", "0"])
     assert result.exit_code == 1 and "buffer size must be positive" in " ".join(result.output.split())
 
@@ -308,10 +307,9 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypa
         "data": {"samples_dir": str(samples)},
         "model": dataclasses.asdict(MODEL),
         "train": {"runs_dir": str(tmp_path / "runs"), **dataclasses.asdict(CFG)},
-        "methods": {"der": {"alpha": CFG.alpha, "replay_batch": CFG.replay_batch}},
+        "methods": {"der": tiny_settings("der")},
     }
-    for key in ("alpha", "beta", "compare", "replay_batch"):
-        del params["train"][key]
+    del params["train"]["settings"]
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     app = typer.Typer()
     app.command()(train_stage.main)
@@ -329,12 +327,11 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypa
 
 
 def test_train_params_errors_name_the_key(tmp_path: Path) -> None:
-    protocol = {k: v for k, v in dataclasses.asdict(CFG).items() if k not in ("alpha", "beta", "compare", "replay_batch")}
-    settings = {"alpha": 1.0, "beta": 1.0, "compare": 2, "replay_batch": 2}
-    params = {"train": dict(protocol), "methods": {"h2c": dict(settings), "der": {"alpha": 0.5, "replay_batch": 2}}}
-    assert TrainConfig.from_params(params, "h2c") == CFG
-    # a method's unused settings are 0: editing h2c's entry cannot change der's configuration
-    assert TrainConfig.from_params(params, "der") == dataclasses.replace(CFG, alpha=0.5, beta=0, compare=0)
+    protocol = {k: v for k, v in dataclasses.asdict(CFG).items() if k != "settings"}
+    params = {"train": dict(protocol), "methods": {"h2c": tiny_settings("h2c"), "der": {"alpha": 0.5, "replay_batch": 2}}}
+    assert TrainConfig.from_params(params, "h2c") == dataclasses.replace(CFG, settings=tiny_settings("h2c"))
+    # a method holds only its own settings: editing h2c's entry cannot change der's configuration
+    assert TrainConfig.from_params(params, "der") == dataclasses.replace(CFG, settings={"alpha": 0.5, "replay_batch": 2})
     del params["methods"]["h2c"]["replay_batch"]
     with pytest.raises(ValueError, match=r"missing key 'methods.h2c.replay_batch'"):
         TrainConfig.from_params(params, "h2c")

@@ -12,11 +12,22 @@ import yaml
 from pipeline.tasks import TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Small values of every setting a built-in learner declares (the unit tests' runs and learners).
+TINY_SETTINGS: dict[str, float | int] = {"alpha": 1.0, "beta": 1.0, "compare": 2, "replay_batch": 2, "penalty": 1.0,
+                                         "gamma": 1.0}
+
+
+def tiny_settings(method: str, **overrides: float | int) -> dict[str, float | int]:
+    """The settings ``method`` declares (registry), at :data:`TINY_SETTINGS` (``overrides`` replace some)."""
+    from pipeline.train.learners import get_method
+
+    values = TINY_SETTINGS | overrides
+    return {s.name: values[s.name] for s in get_method(method).settings}
 
 
 def tiny_params(params: dict[str, Any]) -> dict[str, Any]:
     """``params`` scaled down in place (24 training samples and 5 val cases per task, a 4-channel
-    model, two seeds of DER at buffers 8 and 16 plus ER) and returned."""
+    model, two seeds of DER at buffers 8 and 16 plus ER, Vanilla and Joint) and returned."""
     shorts = [t.short for t in TASKS]
     params["simulate"]["profile"] = "tiny"
     params["simulate"]["profiles"] = {"tiny": {"train_samples": dict.fromkeys(shorts, 24),
@@ -24,7 +35,7 @@ def tiny_params(params: dict[str, Any]) -> dict[str, Any]:
     params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
     params["train"]["snapshots"] = [1, 2, 8]  # Joint trains rows 5-8 only: it keeps T8
     params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
-                       "extra_methods": ["er"]}
+                       "extra_methods": ["er"], "memory_free": ["vanilla", "joint"]}
     params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0, "after": [1, 2]}
     return params
 

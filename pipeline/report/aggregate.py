@@ -28,7 +28,7 @@ from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path, write_json
 from pipeline.params import ParamsError, check_keys, get
 from pipeline.report import figures
-from pipeline.report.results import LABELS, MEMORY_FILE, METRICS, Results, RunKey
+from pipeline.report.results import BOUNDS, MEMORY_FILE, Results, RunKey, Sweep, make_command
 from pipeline.report.claims import claims
 from pipeline.report.tables import Cell, buffer_table, data_table, group_table, summarise, to_markdown
 from pipeline.report.tracks import figure_title as tracks_title
@@ -57,18 +57,18 @@ def _cells(sel: pl.DataFrame, metrics: tuple[str, ...]) -> dict[str, Any]:
 def metrics_json(results: Results) -> dict[str, Any]:
     sweep, v = results.sweep, results.values
     out: dict[str, Any] = {"groups": {}, "buffer_sizes": {}}
-    rows = [*sweep.table_methods, *sweep.extra_methods, *sorted(results.reference)]
+    rows = [*sweep.table_methods, *sweep.extra_rows, *sorted(results.reference)]
     for group in GROUPS:
         out["groups"][group] = {}
         for method in rows:
-            buffer = sweep.buffer_of(method) if method in (*sweep.table_methods, *sweep.extra_methods) else 0
+            buffer = sweep.buffer_of(method) if method in (*sweep.table_methods, *sweep.extra_rows) else 0
             sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == buffer) & (pl.col("group") == group))
-            out["groups"][group][method] = _cells(sel, METRICS)
+            out["groups"][group][method] = _cells(sel, sweep.summary_names)
     for method in sweep.methods:
         out["buffer_sizes"][method] = {}
         for b in sweep.buffer_sizes:
             sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == b) & (pl.col("group") == "IV"))
-            out["buffer_sizes"][method][f"bs{b}"] = _cells(sel, ("fde_bwt", "mr_bwt"))
+            out["buffer_sizes"][method][f"bs{b}"] = _cells(sel, tuple(m.summaries[1] for m in sweep.metrics))
     return out
 
 
@@ -89,15 +89,16 @@ def _last_row_means(results: Results, method: str, buffer: int, name: str, scale
 def write_plots(results: Results, out: Path) -> None:
     """Tidy CSVs for ``dvc plots``: one row per x value, one column per method (means over seeds)."""
     sweep = results.sweep
-    for name, key, scale, stem in (("R_FDE", "fde", 1.0, "per_task_fde"), ("R_MR", "mr", 100.0, "per_task_mr")):
-        replay = {m: _last_row_means(results, m, sweep.main_buffer, name, scale) for m in sweep.methods}
-        base = {m: _last_row_means(results, m, 0, name, scale) for m in ("vanilla", "joint")}
-        base["cv"] = [results.reference["cv"][s][key] * scale for s in SHORTS]
+    for metric in sweep.metrics:
+        stem = f"per_task_{metric.key}"
+        replay = {m: _last_row_means(results, m, sweep.main_buffer, metric.matrix, metric.scale) for m in sweep.methods}
+        base = {m: _last_row_means(results, m, 0, metric.matrix, metric.scale) for m in BOUNDS}
+        base["cv"] = [results.reference["cv"][s][metric.key] * metric.scale for s in SHORTS]
         for suffix, cols in (("", replay), ("_baselines", base)):
             _write_csv(out / f"{stem}{suffix}.csv", ["task_index", "task", *cols],
                        [[i + 1, s, *(cols[m][i] for m in cols)] for i, s in enumerate(SHORTS)])
     v = results.values.filter(pl.col("group") == "IV")
-    for metric, stem in (("fde_bwt", "bwt_by_buffer_fde"), ("mr_bwt", "bwt_by_buffer_mr")):
+    for metric, stem in ((m.summaries[1], f"bwt_by_buffer_{m.key}") for m in sweep.metrics):
         rows = []
         for b in sweep.buffer_sizes:
             sel = v.filter((pl.col("buffer") == b) & (pl.col("metric") == metric))
@@ -127,7 +128,7 @@ def _lanes_local(maps_dir: Path, task: Task, origin_xy: np.ndarray, origin_psi: 
     return lines
 
 
-def _case_study_params(params: dict[str, Any]) -> tuple[list[Task], list[int], float, list[str]]:
+def _case_study_params(params: dict[str, Any], sweep: Sweep) -> tuple[list[Task], list[int], float, list[str]]:
     """``report.case_study``: its tasks, the snapshots to show (each in ``train.snapshots``), min travel, methods."""
     cs = get(params, "report.case_study")
     check_keys(cs, ("tasks", "after", "min_travel", "methods"), "report.case_study")
@@ -148,9 +149,10 @@ def _case_study_params(params: dict[str, Any]) -> tuple[list[Task], list[int], f
             f"{sorted(kept)!r} (the runs keep the weights after those tasks only)"
         )
     methods = get(params, "report.case_study.methods")
-    if not methods or any(m not in LABELS for m in methods):
-        raise ParamsError(f"params.yaml: report.case_study.methods {methods!r}: expected run methods such as "
-                          "[vanilla, h2c]")
+    runs = [*sweep.table_methods, *sweep.extra_rows]
+    if not methods or any(m not in runs for m in methods):
+        raise ParamsError(f"params.yaml: report.case_study.methods {methods!r}: expected methods that the sweep runs "
+                          f"at its main buffer size ({', '.join(runs)})")
     return tasks, after, float(get(params, "report.case_study.min_travel")), list(methods)
 
 
@@ -170,7 +172,7 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     """Fig. 7: each case of ``report.case_study.tasks`` predicted by each method after each of ``after`` tasks
     (the runs' snapshots; seed ``sweep.seeds[0]``, buffer ``sweep.main_buffer``)."""
     sweep = results.sweep
-    tasks, after, travel, methods = _case_study_params(params)
+    tasks, after, travel, methods = _case_study_params(params, sweep)
     model_cfg = ModelConfig.from_params(params)
     seed = sweep.seeds[0]
     models: dict[tuple[str, int], HeatmapPredictor] = {}
@@ -187,7 +189,7 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
                     if not snap.is_file():
                         raise ParamsError(
                             f"{snap}: missing model snapshot ({key.describe()}, after {k} tasks); train.snapshots must "
-                            f"list {k} and the run must be made with it: `dvc repro {key.stage}`"
+                            f"list {k} and the run must be made with it: {make_command(sweep.run_dir(key))}"
                         )
                     model = HeatmapPredictor(model_cfg, case["raster"].shape[1])
                     model.load_state_dict(torch.load(snap, map_location="cpu", weights_only=True))
@@ -207,7 +209,7 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     title = figures.figure_title(
         "case_study", f"test cases after successive tasks (seed {seed}, buffer {sweep.main_buffer}; target frame)\n"
                       "red: predicted heatmap, each panel scaled to its own peak (cells under 2 % of it blank)")
-    figures.case_study(cases, methods, after, title, path)
+    figures.case_study(cases, methods, after, title, path, results.sweep.labels)
 
 
 def write_figures(params: dict[str, Any], results: Results, fig_dir: Path) -> None:
@@ -264,9 +266,10 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
             "",
         ]
     parts.append(to_markdown(data_table(data_counts(results), paper)))
-    for key in ("II", "III"):
-        parts.append(to_markdown(group_table(key, results.values, sweep, confidence)))
-    parts.append(to_markdown(buffer_table(results.values, sweep, confidence, train_samples)))
+    for metric in sweep.metrics:
+        parts.append(to_markdown(group_table(metric, results.values, sweep, confidence)))
+    for metric in sweep.metrics:
+        parts.append(to_markdown(buffer_table(results.values, sweep, confidence, train_samples, metric)))
     parts += [
         "## What the numbers show",
         "",

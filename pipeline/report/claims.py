@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import polars as pl
 
-from pipeline.report.results import LABELS, Sweep
+from pipeline.report.results import Sweep
 from pipeline.report.stats import Interval, paired, t_interval
 from pipeline.report.tables import seeds
 from pipeline.tasks import GROUPS, TASKS
@@ -134,13 +134,13 @@ def _ranked(values: pl.DataFrame, methods: Sequence[str], buffer: int, group: st
     return sorted(((m, seeds(values, m, buffer, group, metric)) for m in methods), key=lambda ms: _mean(ms[1]))
 
 
-def _ranking(ranked: list[tuple[str, dict[int, float]]], metric: str, confidence: float) -> str:
+def _ranking(ranked: list[tuple[str, dict[int, float]]], metric: str, confidence: float, sweep: Sweep) -> str:
     """The best of ``ranked`` (:func:`_ranked`) against the runner-up, with the verdict."""
     if len(ranked) < 2:
-        return f"{LABELS[ranked[0][0]]} is the only replay method"
+        return f"{sweep.label(ranked[0][0])} is the only replay method"
     (best, b), (second, r) = ranked[0], ranked[1]
-    return (f"{LABELS[best]}'s is the lowest; against {LABELS[second]}'s, the runner-up, "
-            + noise(paired(b, r, confidence), metric, confidence, f"{LABELS[second]} − {LABELS[best]}"))
+    return (f"{sweep.label(best)}'s is the lowest; against {sweep.label(second)}'s, the runner-up, "
+            + noise(paired(b, r, confidence), metric, confidence, f"{sweep.label(second)} − {sweep.label(best)}"))
 
 
 def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
@@ -148,15 +148,15 @@ def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
     for metric in ("fde_bwt", "mr_bwt"):
         van = seeds(values, "vanilla", 0, group, metric)
         ranked = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)
-        listed = ", ".join(f"{LABELS[m]} {_num(_mean(s), metric)}" for m, s in ranked)
+        listed = ", ".join(f"{sweep.label(m)} {_num(_mean(s), metric)}" for m, s in ranked)
         per = dict(ranked)
         below = [m for m in sweep.methods if paired(van, per[m], confidence).below_zero]
         within = [m for m in sweep.methods if m not in below]
-        vs = (f"below Vanilla's beyond seed noise: {', '.join(LABELS[m] for m in below) or 'none'}"
-              + (f"; within seed noise of it: {', '.join(LABELS[m] for m in within)}" if within else ""))
+        vs = (f"below Vanilla's beyond seed noise: {', '.join(sweep.label(m) for m in below) or 'none'}"
+              + (f"; within seed noise of it: {', '.join(sweep.label(m) for m in within)}" if within else ""))
         out.append(f"{_name(metric)} {listed} {_unit(metric)} against Vanilla's "
                    f"{_with_unit(_mean(van), metric)}: "
-                   f"{_ranking(ranked, metric, confidence)}; {vs}")
+                   f"{_ranking(ranked, metric, confidence, sweep)}; {vs}")
     return f"**Replay** (Group {group}, buffer {sweep.main_buffer}): " + ". ".join(out) + "."
 
 
@@ -168,11 +168,11 @@ def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
             ranked = _ranked(values, sweep.methods, b, group, metric)
             (best, s1) = ranked[0]
             if len(ranked) < 2:
-                cells.append(f"{b}: {LABELS[best]} ({_num(_mean(s1), metric)}; the only replay method)")
+                cells.append(f"{b}: {sweep.label(best)} ({_num(_mean(s1), metric)}; the only replay method)")
                 continue
             (second, s2) = ranked[1]
             iv = paired(s1, s2, confidence)
-            cells.append(f"{b}: {LABELS[best]} ({_num(_mean(s1), metric)}; against {LABELS[second]} "
+            cells.append(f"{b}: {sweep.label(best)} ({_num(_mean(s1), metric)}; against {sweep.label(second)} "
                          f"{'beyond' if iv.beyond_noise else 'within'} seed noise)")
         out.append(f"lowest {_name(metric)} at buffer " + ", ".join(cells))
     return f"**By buffer size** (Table IV, Group {group}): " + "; ".join(out) + "."
@@ -180,20 +180,20 @@ def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
 
 def _extra(values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
     group, out = list(GROUPS)[-1], []
-    for extra in sweep.extra_methods:
+    for extra in sweep.extra_rows:
         parts = []
         for metric in ("fde_avg", "fde_bwt"):
             e = seeds(values, extra, sweep.main_buffer, group, metric)
             best, b = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)[0]
-            text = (f"{_name(metric)} {_with_unit(_mean(e), metric)} against {LABELS[best]}'s "
+            text = (f"{_name(metric)} {_with_unit(_mean(e), metric)} against {sweep.label(best)}'s "
                     f"{_num(_mean(b), metric)} (the lowest of the main rows): "
-                    + noise(paired(b, e, confidence), metric, confidence, f"{LABELS[extra]} − {LABELS[best]}"))
+                    + noise(paired(b, e, confidence), metric, confidence, f"{sweep.label(extra)} − {sweep.label(best)}"))
             if metric == "fde_avg":
                 j = seeds(values, "joint", 0, group, metric)
                 text += (f"; against Joint's {_num(_mean(j), metric)}: "
-                         + noise(paired(j, e, confidence), metric, confidence, f"{LABELS[extra]} − Joint"))
+                         + noise(paired(j, e, confidence), metric, confidence, f"{sweep.label(extra)} − Joint"))
             parts.append(text)
-        out.append(f"**{LABELS[extra]}** (an extra row; Group {group}, buffer {sweep.main_buffer}): " + ". ".join(parts) + ".")
+        out.append(f"**{sweep.label(extra)}** (an extra row; Group {group}, buffer {sweep.main_buffer}): " + ". ".join(parts) + ".")
     return out
 
 
@@ -221,7 +221,7 @@ def _memory(memory: pl.DataFrame | None, sweep: Sweep) -> str | None:
         if slots.len():
             lo, hi = int(slots.min()), int(slots.max())
             span = f"{lo}" if lo == hi else f"{lo}–{hi}"
-            parts.append(f"{LABELS[m]} {span}")
+            parts.append(f"{sweep.label(m)} {span}")
     note = " (H2C: its two buffers, M_sp and M_cp, together; `buffer.json` does not split them)" \
         if "h2c" in sweep.methods else ""
     return (f"**Memory** (`reports/figures/buffer_composition.png`): after all {len(TASKS)} tasks, slots of the "

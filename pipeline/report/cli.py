@@ -10,6 +10,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any, Optional
 
 import polars as pl
@@ -20,18 +21,16 @@ from rich.table import Table as RichTable
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path
 from pipeline.report.claims import HEADLINE_FDE, HEADLINE_MR, headline, paper_headline
+from pipeline.metric import Metric
 from pipeline.report.results import (
-    LABELS,
     MEMORY_FILE,
     MEMORY_SCHEMA,
-    METRICS,
     PAPER_FILE,
     VALUES_SCHEMA,
     Sweep,
     load_paper,
 )
 from pipeline.report.tables import (
-    GROUP_TABLES,
     Cell,
     Row,
     Table,
@@ -58,19 +57,14 @@ class Format(str, Enum):
     csv = "csv"
 
 
-class Metric(str, Enum):
-    fde = "fde"
-    mr = "mr"
-
-
 def _check_sweep(sweep: Sweep, meta: dict[str, Any]) -> None:
     """Types of reports/sweep.json (raises TypeError/ValueError, turned into one named error by :func:`_load`)."""
     ints = [*sweep.seeds, *sweep.buffer_sizes, sweep.main_buffer]
     if any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in ints):
         raise TypeError("seeds and buffer sizes must be integers >= 0")
-    if any(not isinstance(m, str) for m in (*sweep.methods, *sweep.extra_methods)):
+    if any(not isinstance(m, str) for m in (*sweep.methods, *sweep.extra_methods, *sweep.memory_free)):
         raise TypeError("methods must be names")
-    for name in ("methods", "extra_methods", "seeds", "buffer_sizes"):
+    for name in ("methods", "extra_methods", "memory_free", "seeds", "buffer_sizes"):
         values = getattr(sweep, name)
         if len(set(values)) != len(values):
             raise ValueError(f"{name} lists a value twice: {list(values)}")
@@ -107,11 +101,12 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
         raise InputError(f"{runs}: {dup.height} rows share one key, e.g. method {r['method']}, buffer {r['buffer']}, "
                          f"seed {r['seed']}, group {r['group']}, metric {r['metric']}; expected one row per key "
                          "(a duplicated row would bias the mean); rerun `dvc repro aggregate`")
-    unknown = values.filter(~pl.col("group").is_in(list(GROUPS)) | ~pl.col("metric").is_in(list(METRICS)))
+    names = list(sweep.summary_names)
+    unknown = values.filter(~pl.col("group").is_in(list(GROUPS)) | ~pl.col("metric").is_in(names))
     if unknown.height:
         r = unknown.row(0, named=True)
         raise InputError(f"{runs}: group {r['group']!r} / metric {r['metric']!r}: expected groups {', '.join(GROUPS)} "
-                         f"and metrics {', '.join(METRICS)}")
+                         f"and metrics {', '.join(names)} (declared in {sweep_file})")
     expected = {(m, b, s) for m, b, s in ((k.method, k.buffer, k.seed) for k in sweep.runs())}
     found = set(values.select("method", "buffer", "seed").unique().iter_rows())
     missing = sorted(expected - found)
@@ -129,11 +124,10 @@ def _tables(values: pl.DataFrame, sweep: Sweep, meta: dict[str, Any], groups: li
     """Tables II-IV of ``groups`` and ``metrics``; with ``data``, Table I first (the paper's columns from ``paper``)."""
     confidence = float(meta.get("confidence", 0.95))
     out = [data_table(meta["data"], paper)] if data and isinstance(meta.get("data"), dict) else []
-    out += [group_table(key, values, sweep, confidence, tuple(groups)) for key, (fam, _) in GROUP_TABLES.items()
-           if fam in metrics]
+    chosen = [m for m in sweep.metrics if m.key in metrics]
+    out += [group_table(m, values, sweep, confidence, tuple(groups)) for m in chosen]
     if "IV" in groups:
-        for metric in metrics:
-            out.append(buffer_table(values, sweep, confidence, meta.get("train_samples"), metric=f"{metric}_bwt"))
+        out += [buffer_table(values, sweep, confidence, meta.get("train_samples"), m) for m in chosen]
     return out
 
 
@@ -166,9 +160,19 @@ def _check_groups(group: Optional[list[str]]) -> list[str]:
     return [g for g in GROUPS if g in groups]
 
 
+def _check_metrics(metric: Optional[list[str]], sweep: Sweep, default: list[str] | None = None) -> list[str]:
+    """The ``--metric`` keys, each a metric the runs declare (reports/sweep.json); ``default`` (or all) without one."""
+    known = [m.key for m in sweep.metrics]
+    bad = [m for m in metric or [] if m not in known]
+    if bad:
+        raise InputError(f"--metric {bad[0]!r}: expected one of {', '.join(known)} (the metrics of reports/sweep.json)")
+    return list(metric) if metric else list(default if default is not None else known)
+
+
 FORMAT = typer.Option(Format.rich, "--format", "-f", help="rich (terminal), markdown, latex or csv.")
 GROUP = typer.Option(None, "--group", "-g", help="Group(s) I..IV (repeat the option; default: all).")
-METRIC = typer.Option(None, "--metric", "-m", help="fde or mr (default: both).")
+METRIC = typer.Option(None, "--metric", "-m", help="A declared metric: fde, mr, mr_2m, ... (repeat the option; "
+                                                    "default: every declared metric).")
 OUT = typer.Option(None, "--out", "-o", help="Write to this file instead of the terminal ('-': stdout; a device or "
                                               "FIFO is written into, a regular file replaced atomically).")
 REPORTS = typer.Option(Path("reports"), "--reports", help="The reports directory.")
@@ -176,11 +180,12 @@ REPORTS = typer.Option(Path("reports"), "--reports", help="The reports directory
 
 @app.command()
 @clean_errors
-def tables(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Optional[list[Metric]] = METRIC,
+def tables(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Optional[list[str]] = METRIC,
            out: Optional[Path] = OUT, reports: Path = REPORTS) -> None:
-    """Tables II (FDE), III (MR) per group and IV (Group IV BWT by buffer size): mean ± std over seeds."""
+    """Tables II (FDE), III (MR) (and one per other declared metric) per group and IV (Group IV BWT by buffer
+    size): mean ± std over seeds."""
     values, sweep, meta = _load(reports)
-    metrics = [m.value for m in metric] if metric else ["fde", "mr"]
+    metrics = _check_metrics(metric, sweep)
     paper = load_paper(PAPER_FILE) if PAPER_FILE.is_file() else None
     every = group is None and metric is None  # Table I with the full set only
     _emit(_tables(values, sweep, meta, _check_groups(group), metrics, every, paper), fmt, out,
@@ -191,13 +196,14 @@ def tables(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opt
 PAPER_CANDIDATES = {"vanilla", "agem", "der", "gss", "h2c"}
 
 
-def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) -> list[Table]:
-    """The paper's Tables II-IV, its best value per column among the continual learners in bold (no † mark: the
-    paper gives no per-run values to pair)."""
+def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[Metric]) -> list[Table]:
+    """The paper's Tables II-IV of ``metrics`` (those it has), its best value per column among the continual
+    learners in bold (no † mark: the paper gives no per-run values to pair)."""
     source = "paper (Lin et al., IEEE T-ITS; 10 runs on INTERACTION)"
     out = []
-    for key, (family, title) in GROUP_TABLES.items():
-        if family not in metrics:
+    for metric in metrics:
+        key, family = metric.table, metric.key
+        if key not in paper["tables"]:
             continue
         values = paper["tables"][key]["values"]
         rows = []
@@ -212,7 +218,7 @@ def _paper_tables(paper: dict[str, Any], groups: list[str], metrics: list[str]) 
         columns = [f"{g} {family.upper()}-{kind.upper()}" for g in groups for kind in ("avg", "bwt")]
         out.append(Table(key, f"Table {key}, {source}: {paper['tables'][key]['title']}", PAPER_CAPTION, columns,
                          [rows]))
-    if "IV" in groups and "fde" in metrics:
+    if "IV" in groups and "fde" in [m.key for m in metrics]:
         values = paper["tables"]["IV"]["values"]
         sizes = sorted({int(b) for per in values.values() for b in per})
         rows = [Row(PAPER_METHODS.get(n, n), n, [Cell(per[str(b)]["mean"], per[str(b)]["std"], 10) if str(b) in per
@@ -248,19 +254,19 @@ def _headline_lines(published: dict[str, Any], values: pl.DataFrame, sweep: Swee
 
 @app.command()
 @clean_errors
-def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Optional[list[Metric]] = METRIC,
+def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Optional[list[str]] = METRIC,
           out: Optional[Path] = OUT, reports: Path = REPORTS,
           paper_file: Path = typer.Option(PAPER_FILE, "--paper-file", help="The paper's published tables.")) -> None:
     """The paper's published Tables I-IV beside this project's, same layout, each labelled; then the paper's
     headline numbers (as stated, from its tables, on this project's runs)."""
     published = load_paper(paper_file)
     groups = _check_groups(group)
-    metrics = [m.value for m in metric] if metric else ["fde", "mr"]
     values, sweep, meta = _load(reports)
+    metrics = _check_metrics(metric, sweep, [m.key for m in sweep.metrics if m.table])  # default: the paper's
     ours = _tables(values, sweep, meta, groups, metrics, data=True, paper=published)
     for t in ours:
         t.title = "this project: " + t.title
-    theirs = _paper_tables(published, groups, metrics)
+    theirs = _paper_tables(published, groups, [m for m in sweep.metrics if m.key in metrics])
     pairs = [t for t in ours if t.key == "I"]
     for t in theirs:
         pairs.append(t)
@@ -272,6 +278,32 @@ def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opti
     if fmt is Format.rich:
         console.print("\n".join(_headline_lines(published, values, sweep, float(meta.get("confidence", 0.95)))),
                       highlight=False)
+
+
+@app.command()
+@clean_errors
+def methods() -> None:
+    """Every registered method (this repository's and those of installed packages' entry points) and metric."""
+    from pipeline.metric import declared
+    from pipeline.train.learners import ENTRY_POINT_GROUP, methods as registered
+
+    table = RichTable(title=f"Methods (params.yaml methods.<name>; other packages: entry point group {ENTRY_POINT_GROUP})",
+                      title_justify="left")
+    for column in ("name", "label", "settings", "memory", "task boundaries", "registered by"):
+        table.add_column(column)
+    for m in registered().values():
+        settings = ", ".join(s.name for s in m.settings) or "–"
+        table.add_row(m.name, m.label, settings, "yes" if m.memory else "no",
+                      "joint" if m.joint else "yes" if m.task_based else "no",
+                      m.source.removeprefix("pipeline.train.learners."))
+    console = Console()
+    console.print(table)
+    metrics = RichTable(title="Metrics (pipeline.metric)", title_justify="left")
+    for column in ("key", "matrix", "label", "unit", "paper table", "description"):
+        metrics.add_column(column)
+    for m in declared():
+        metrics.add_row(m.key, m.matrix, m.label, m.unit, m.table or "–", m.description)
+    console.print(metrics)
 
 
 @app.command()
@@ -366,14 +398,15 @@ def _metrics_at(rev: Optional[str], target: str) -> dict[str, Any]:
 @clean_errors
 def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."),
          b_rev: Optional[str] = typer.Argument(None, help="New git revision (default: the workspace)."),
-         metric: Optional[list[Metric]] = METRIC,
+         metric: Optional[list[str]] = METRIC,
          target: str = typer.Option("reports/metrics.json", "--target", help="Metrics file to compare."),
          params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file (train.runs_dir, "
                                                                            "report.confidence).")) -> None:
     """This project's tables at two revisions: every changed cell as old → new (Δ), one table per metric;
     then, from the runs' per-seed numbers paired by seed, whether each change is beyond seed noise."""
     old, new = _flatten(_metrics_at(a_rev, target)), _flatten(_metrics_at(b_rev, target))
-    families = [m.value for m in metric] if metric else ["fde", "mr"]
+    label = _labels()
+    families = metric or list(dict.fromkeys(m.rsplit("_", 1)[0] for _, _, m in (*old, *new)))
     console = Console()
     changed = 0
     for fam in families:
@@ -401,13 +434,23 @@ def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."
                         changed += 1
                     else:
                         cells.append(f"[dim]{n:.2f}[/]")
-                table.add_row(LABELS.get(me, me), *cells)
+                table.add_row(label(me), *cells)
                 any_row = True
             if any_row:
                 console.print(table)
     console.print(f"{changed} cell(s) changed" if changed else "no change")
     if changed:
         _noise_verdict(a_rev, b_rev, families, params, console)
+
+
+def _labels(path: Path = Path("reports/sweep.json")) -> Callable[[str], str]:
+    """Method name -> its label, from the workspace's reports/sweep.json (the name itself where it has none)."""
+    try:
+        labels = json.loads(path.read_text()).get("labels", {})
+    except (OSError, ValueError, AttributeError):
+        labels = {}
+    labels = labels if isinstance(labels, dict) else {}
+    return lambda method: str(labels.get(method, method))
 
 
 def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params: Path, console: Console) -> None:
@@ -417,13 +460,13 @@ def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params
     p = load_params(params)
     confidence = float(get(p, "report.confidence", str(params)))
     diffs = [d for d in seed_diffs(a_rev, b_rev, str(get(p, "train.runs_dir", str(params))), confidence)
-             if d.metric.split("_")[0] in families and d.mean != 0.0]
+             if d.metric.rsplit("_", 1)[0] in families and d.mean != 0.0]
     table = RichTable(title=f"per-seed paired differences (new − old), {confidence:.0%} t interval over seeds",
                       title_justify="left")
     for column in ("group", "method", "buffer", "metric", "seeds", "mean Δ", "interval", "verdict"):
         table.add_column(column)
     for d in sorted(diffs, key=lambda d: (d.group, d.method, d.buffer, d.metric)):
-        table.add_row(d.group, LABELS.get(d.method, d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
+        table.add_row(d.group, _labels()(d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
                       f"±{d.half:.3f}" if d.n >= 2 else "–",
                       "[red]beyond seed noise[/]" if d.beyond_noise else "within seed noise")
     if diffs:

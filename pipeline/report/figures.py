@@ -27,7 +27,8 @@ import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
 from pipeline.io import atomic_path  # noqa: E402
-from pipeline.report.results import LABELS, Results, RunKey  # noqa: E402
+from pipeline.metric import Metric  # noqa: E402
+from pipeline.report.results import Results, Sweep  # noqa: E402
 from pipeline.tasks import GROUPS, TASKS  # noqa: E402
 
 SHORTS = [t.short for t in TASKS]
@@ -52,13 +53,19 @@ def _save(fig: plt.Figure, path: Path) -> None:
     plt.close(fig)
 
 
+def paper_metrics(sweep: Sweep) -> list[Metric]:
+    """The declared metrics the paper's figures show: those it has a table of (FDE, MR)."""
+    return [m for m in sweep.metrics if m.table]
+
+
 def r_matrices(results: Results, path: Path) -> None:
     sweep = results.sweep
     methods = [m for m in sweep.table_methods if m != "joint"]
+    metrics = paper_metrics(sweep)
     n = GROUPS["I"]
-    fig, axes = plt.subplots(2, len(methods), figsize=(2.4 * len(methods), 5.2), squeeze=False)
-    for i, (name, scale, unit) in enumerate((("R_FDE", 1.0, "m"), ("R_MR", 100.0, "%"))):
-        mats = [results.stack(m, sweep.buffer_of(m), name).mean(axis=0)[:n, :n] * scale for m in methods]
+    fig, axes = plt.subplots(len(metrics), len(methods), figsize=(2.4 * len(methods), 2.6 * len(metrics)), squeeze=False)
+    for i, metric in enumerate(metrics):
+        mats = [results.stack(m, sweep.buffer_of(m), metric.matrix).mean(axis=0)[:n, :n] * metric.scale for m in methods]
         vmax = float(np.nanmax(np.stack(mats)))  # one colour scale per metric, shared by the methods
         for j, (method, R) in enumerate(zip(methods, mats)):
             ax = axes[i, j]
@@ -69,7 +76,7 @@ def r_matrices(results: Results, path: Path) -> None:
                             color="white" if v > 0.55 * vmax else "black")
             ax.set_xticks(range(n), SHORTS[:n], fontsize=7)
             ax.set_yticks(range(n), [f"after {s}" for s in SHORTS[:n]] if j == 0 else [], fontsize=7)
-            ax.set_title(f"{LABELS[method]}: {name.replace('R_', '')} ({unit})", fontsize=9)
+            ax.set_title(f"{results.sweep.label(method)}: {metric.label} ({metric.unit})", fontsize=9)
     fig.suptitle(figure_title("R_matrices", f"Group I result matrices (buffer {sweep.main_buffer}, mean over "
                                             f"{len(sweep.seeds)} seeds)"), fontsize=10)
     _save(fig, path)
@@ -78,23 +85,23 @@ def r_matrices(results: Results, path: Path) -> None:
 def per_task(results: Results, path: Path) -> None:
     sweep = results.sweep
     last = len(TASKS) - 1
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.0), layout="constrained")
+    metrics = paper_metrics(sweep)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(6 * len(metrics), 4.0), layout="constrained", squeeze=False)
     x = np.arange(len(TASKS))
-    for ax, (name, scale, unit) in zip(axes, (("R_FDE", 1.0, "FDE (m)"), ("R_MR", 100.0, "MR (%)"))):
+    for ax, metric in zip(axes[0], metrics):
         for method in sweep.table_methods:
-            rows = results.stack(method, sweep.buffer_of(method), name)[:, last] * scale
+            rows = results.stack(method, sweep.buffer_of(method), metric.matrix)[:, last] * metric.scale
             mean, std = rows.mean(axis=0), rows.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(len(TASKS))
-            ax.plot(x, mean, marker="o", label=LABELS[method], linestyle="--" if method == "joint" else "-")
+            ax.plot(x, mean, marker="o", label=results.sweep.label(method), linestyle="--" if method == "joint" else "-")
             ax.fill_between(x, mean - std, mean + std, alpha=0.15)
         if results.reference.get("cv"):
-            key = "fde" if name == "R_FDE" else "mr"
-            ax.plot(x, [results.reference["cv"][s][key] * scale for s in SHORTS], color="grey", linestyle=":",
-                    label=LABELS["cv"])
+            ax.plot(x, [results.reference["cv"][s][metric.key] * metric.scale for s in SHORTS], color="grey", linestyle=":",
+                    label=results.sweep.label("cv"))
         ax.set_xticks(x, [f"T{i + 1} {s}" for i, s in enumerate(SHORTS)], fontsize=8)
         ax.set_xlabel("task (stream order)")
-        ax.set_ylabel(unit)
+        ax.set_ylabel(f"{metric.label} ({metric.unit})")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=2)
+    axes[0, 0].legend(fontsize=8, ncol=2)
     fig.suptitle(figure_title("per_task", f"per-task error after all {len(TASKS)} tasks (mean ± {STD}, over "
                                           f"{len(sweep.seeds)} seeds; buffer {sweep.main_buffer})"), fontsize=10)
     _save(fig, path)
@@ -103,16 +110,18 @@ def per_task(results: Results, path: Path) -> None:
 def bwt_by_buffer(results: Results, path: Path) -> None:
     sweep = results.sweep
     v = results.values.filter(pl.col("group") == "IV")
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.0), layout="constrained")
+    metrics = paper_metrics(sweep)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4.0), layout="constrained", squeeze=False)
     sizes = list(sweep.buffer_sizes)
-    for ax, (metric, unit) in zip(axes, (("mr_bwt", "MR-BWT (%)"), ("fde_bwt", "FDE-BWT (m)"))):
+    for ax, m in zip(axes[0], metrics):
+        metric, unit = m.summaries[1], f"{m.label}-BWT ({m.unit})"
         for k, method in enumerate(sweep.methods):
             sel = v.filter((pl.col("method") == method) & (pl.col("metric") == metric))
             per_size = [sel.filter(pl.col("buffer") == b)["value"].to_numpy() for b in sizes]
             means = np.array([p.mean() if p.size else np.nan for p in per_size])
             stds = np.array([p.std(ddof=1) if p.size > 1 else 0.0 for p in per_size])
             shift = 1 + (k - (len(sweep.methods) - 1) / 2) * 0.035  # side by side on the log axis
-            bars = ax.errorbar(np.array(sizes) * shift, means, yerr=stds, marker="o", capsize=3, label=LABELS[method])
+            bars = ax.errorbar(np.array(sizes) * shift, means, yerr=stds, marker="o", capsize=3, label=results.sweep.label(method))
             ax.scatter(sel["buffer"].to_numpy() * shift, sel["value"].to_numpy(), s=10, alpha=0.35,
                        color=bars.lines[0].get_color(), linewidths=0)
         van = v.filter((pl.col("method") == "vanilla") & (pl.col("metric") == metric))["value"].mean()
@@ -124,7 +133,7 @@ def bwt_by_buffer(results: Results, path: Path) -> None:
         ax.set_xlabel("buffer size (samples)")
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0, 0].legend(fontsize=8)
     fig.suptitle(figure_title("bwt_by_buffer", f"Group IV backward transfer by buffer size (mean ± {STD}, over "
                                                f"{len(sweep.seeds)} seeds; points: seeds)"), fontsize=10)
     _save(fig, path)
@@ -147,7 +156,7 @@ def buffer_composition(results: Results, path: Path) -> None:
             ax.bar(np.arange(len(TASKS)), grid[:, t], bottom=bottom, color=colors[t], label=SHORTS[t], width=0.8)
             bottom += grid[:, t]
         ax.set_xticks(np.arange(len(TASKS)), SHORTS, fontsize=7, rotation=45)
-        ax.set_title(LABELS[method], fontsize=9)
+        ax.set_title(results.sweep.label(method), fontsize=9)
         ax.set_xlabel("after task", fontsize=8)
     axes[0, 0].set_ylabel(f"memory slots (of {sweep.main_buffer})")
     axes[0, -1].legend(fontsize=7, title="samples of", loc="upper left", bbox_to_anchor=(1.0, 1.0))
@@ -155,7 +164,8 @@ def buffer_composition(results: Results, path: Path) -> None:
     _save(fig, path)
 
 
-def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[int], title: str, path: Path) -> None:
+def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[int], title: str, path: Path,
+               labels: dict[str, str]) -> None:
     """Draw the case-study grid: one row per (case, method), one column per snapshot ``after[j]`` (tasks
     learned). Each case is a dict with ``label``, ``task`` (0-based index of its task), ``lanes`` (lane
     boundary polylines [P, 2]), ``agents`` [A, T, F], ``valid`` [A, T], ``future`` [30, 2] (target frame, m)
@@ -194,7 +204,7 @@ def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[in
             ax.set_ylim(Y_MIN, Y_MAX)
             ax.set_aspect("equal")
             learned = "" if k > case["task"] else f" ({SHORTS[case['task']]} not yet learned)"
-            ax.set_title(f"{case['label']}\n{LABELS[methods[i]]}, after T{k} {SHORTS[k - 1]}{learned}\n"
+            ax.set_title(f"{case['label']}\n{labels.get(methods[i], methods[i])}, after T{k} {SHORTS[k - 1]}{learned}\n"
                          f"FDE {p['fde']:.2f} m", fontsize=8)
             ax.tick_params(labelsize=7)
             if j == 0:
@@ -204,7 +214,3 @@ def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[in
     fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle(title, fontsize=10)
     _save(fig, path)
-
-
-def run_label(key: RunKey) -> str:
-    return f"{LABELS.get(key.method, key.method)} (seed {key.seed}, buffer {key.buffer})"

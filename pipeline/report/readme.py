@@ -21,7 +21,7 @@ import yaml
 from pipeline.errors import InputError
 from pipeline.params import get
 from pipeline.report.claims import claims
-from pipeline.report.results import LABELS, MEMORY_FREE_RUNS, RunKey, Sweep
+from pipeline.report.results import BOUNDS, RunKey, Sweep
 from pipeline.report.tables import buffer_table, group_table, to_markdown
 from pipeline.sweep.view import run_seconds
 from pipeline.tasks import GROUPS, TASKS
@@ -56,8 +56,10 @@ def _per_task(counts: dict[str, int], what: str) -> str:
     return f"{total:,} {what} ({' / '.join(f'{counts[t.short]:,}' for t in TASKS)} for {' / '.join(t.short for t in TASKS)})"
 
 
-def _rows(methods: list[str]) -> str:
-    return ", ".join(LABELS.get(m, m) for m in methods) or "none"
+def _rows(profile_sweep: dict[str, Any], sweep: Sweep) -> str:
+    """A profile's extra rows: its extra methods, then its memory-free methods other than the bounds."""
+    methods = [*profile_sweep["extra_methods"], *(m for m in profile_sweep["memory_free"] if m not in BOUNDS)]
+    return ", ".join(sweep.label(m) for m in methods) or "none"
 
 
 def cost_estimate(root: Path, sweep: Sweep, paper_sweep: dict[str, Any], train_ratio: float,
@@ -68,15 +70,15 @@ def cost_estimate(root: Path, sweep: Sweep, paper_sweep: dict[str, Any], train_r
     paper buffer size. None without timings."""
     k_train, k_test = train_ratio * RASTER_1M_STEP_RATIO, test_ratio * RASTER_1M_STEP_RATIO
     measured: dict[str, float] = {}
-    for method in [*MEMORY_FREE_RUNS, *sweep.methods, *sweep.extra_methods]:
-        buffers = [0] if method in MEMORY_FREE_RUNS else list(sweep.buffer_sizes) if method in sweep.methods \
+    for method in [*sweep.memory_free, *sweep.methods, *sweep.extra_methods]:
+        buffers = [0] if method in sweep.memory_free else list(sweep.buffer_sizes) if method in sweep.methods \
             else [sweep.main_buffer]
         times = [t for b in buffers for s in sweep.seeds if (t := run_seconds(root / sweep.run_dir(RunKey(method, b, s))))]
         if not times:
             return None
         measured[method] = sum(tr * k_train + ev * k_test for tr, ev in times) / len(times) / 3600.0
     n_sizes = len(paper_sweep["buffer_sizes"])
-    out = {m: measured[m] for m in MEMORY_FREE_RUNS}
+    out = {m: measured[COST_PROXY.get(m, m)] for m in paper_sweep["memory_free"]}
     for m in paper_sweep["methods"]:
         out[m] = measured[COST_PROXY.get(m, m)] * n_sizes
     for m in paper_sweep["extra_methods"]:
@@ -100,12 +102,12 @@ def profiles_block(root: Path, params: dict[str, Any], sweep: Sweep, data: dict[
         f"{made_train:,} training samples and {made_test:,} test cases: a case holds several cars, so a task's last "
         f"case may overshoot), a {default['preprocess']['raster_resolution']:g} m raster (the heatmap stays at the "
         f"paper's 0.5 m), {len(ds['seeds'])} seeds, buffer sizes {' / '.join(f'{b:,}' for b in ds['buffer_sizes'])} "
-        f"(main {ds['main_buffer']:,}), extra rows: {_rows(ds['extra_methods'])}. `h2c-stage profile paper` switches "
+        f"(main {ds['main_buffer']:,}), extra rows: {_rows(ds, sweep)}. `h2c-stage profile paper` switches "
         f"`params.yaml` to the paper's settings (`profiles/paper.yaml`): Table I's {sum(p_train.values()):,} training "
         f"samples, the validation splits' {sum(p_val.values()):,} test cases, a "
         f"{paper['preprocess']['raster_resolution']:g} m raster, {len(ps['seeds'])} seeds, buffer sizes "
         f"{' / '.join(f'{b:,}' for b in ps['buffer_sizes'])} (main {ps['main_buffer']:,}), extra rows: "
-        f"{_rows(ps['extra_methods'])}; `h2c-stage profile default` switches back.",
+        f"{_rows(ps, sweep)}; `h2c-stage profile default` switches back.",
     ]
     cost = cost_estimate(root, sweep, ps, sum(p_train.values()) / made_train, sum(p_val.values()) / made_test) if \
         default["sweep"] == {k: v for k, v in sweep.to_json().items() if k in default["sweep"]} else None
@@ -120,10 +122,11 @@ def profiles_block(root: Path, params: dict[str, Any], sweep: Sweep, data: dict[
             f"the measured cost of a step at 1 m against 2 m (×{RASTER_1M_STEP_RATIO}, Vanilla, 1 thread), give per "
             f"seed about {cost['vanilla']:.1f} CPU-hours for Vanilla and {cost['joint']:.1f} for Joint; over the "
             f"{len(ps['buffer_sizes'])} buffer sizes "
-            + ", ".join(f"{cost[m]:.1f} for {LABELS[m]}" for m in ps["methods"])
-            + "; at the main buffer size " + ", ".join(f"{cost[m]:.1f} for {LABELS[m]}" for m in ps["extra_methods"])
-            + (f" ({', '.join(LABELS[m] for m in proxies)} costed as "
-               f"{', '.join(LABELS[COST_PROXY[m]] for m in proxies)}, which the default profile runs)" if proxies else "")
+            + ", ".join(f"{cost[m]:.1f} for {sweep.label(m)}" for m in ps["methods"])
+            + "; at the main buffer size " + ", ".join(f"{cost[m]:.1f} for {sweep.label(m)}" for m in ps["extra_methods"])
+            + "".join(f", {cost[m]:.1f} for {sweep.label(m)}" for m in ps["memory_free"] if m not in BOUNDS)
+            + (f" ({', '.join(sweep.label(m) for m in proxies)} costed as "
+               f"{', '.join(sweep.label(COST_PROXY[m]) for m in proxies)}, which the default profile runs)" if proxies else "")
             + f": about {per_seed:.0f} CPU-hours per seed, **about {per_seed * len(ps['seeds']):.0f} CPU-hours for the "
               f"{len(ps['seeds'])} seeds** (single-threaded runs; no GPU figure was measured). That is cluster work: "
               "`h2c-stage sweep` runs the stages on a Dask cluster (next section).",
@@ -138,8 +141,8 @@ def results_block(values: pl.DataFrame, sweep: Sweep, meta: dict[str, Any], memo
     parts = [
         f"Group {last} of Tables II and IV as `h2c-report tables -g {last} -m fde -f markdown` prints them:",
         "",
-        to_markdown(group_table("II", values, sweep, confidence, (last,))),
-        to_markdown(buffer_table(values, sweep, confidence, meta.get("train_samples"))),
+        to_markdown(group_table(sweep.metric("fde"), values, sweep, confidence, (last,))),
+        to_markdown(buffer_table(values, sweep, confidence, meta.get("train_samples"), sweep.metric("fde"))),
         f"What the data shows ({len(sweep.seeds)} seeds, buffer {sweep.main_buffer}; all numbers in "
         "`reports/README.md` and `reports/runs.csv`; generated from them by `h2c-report readme`, every comparison "
         f"paired by seed at {confidence:.0%}, as the tables' †: \"within seed noise\" where the interval holds 0):",

@@ -25,17 +25,14 @@ import numpy as np
 import polars as pl
 
 from pipeline.errors import InputError, clip
-from pipeline.params import ParamsError, check_keys, get
+from pipeline.metric import Metric, summary_names
+from pipeline.params import ParamsError, check_keys, get, run_dir
 from pipeline.tasks import GROUPS, TASKS
 
-#: Methods without memory: one run per seed, run directory ``bs0``.
-MEMORY_FREE_RUNS: tuple[str, ...] = ("vanilla", "joint")
-#: Names in tables and figures.
-LABELS: dict[str, str] = {
-    "vanilla": "Vanilla", "er": "ER", "der": "DER", "derpp": "DER++", "gss": "GSS", "agem": "A-GEM", "h2c": "H2C",
-    "h2c_sp_only": "H2C (M_sp only)", "h2c_cp_only": "H2C (M_cp only)", "joint": "Joint", "cv": "CV", "ctra": "CTRA",
-}
-METRICS: tuple[str, ...] = ("fde_avg", "fde_bwt", "mr_avg", "mr_bwt", "mr_2m_avg", "mr_2m_bwt")
+#: The memory-free methods that frame Tables II-III (the lower and the upper bound), always run.
+BOUNDS: tuple[str, ...] = ("vanilla", "joint")
+#: Names in tables and figures of the reference predictors (the methods' come from the registry).
+REFERENCE_LABELS: dict[str, str] = {"cv": "CV", "ctra": "CTRA"}
 REFERENCE_FILE = Path("reference") / "metrics.json"
 #: reports/memory.csv: per run, memory slots per task after each task.
 MEMORY_FILE = "memory.csv"
@@ -72,20 +69,21 @@ class RunKey:
     buffer: int
     seed: int
 
-    @property
-    def stage(self) -> str:
-        """The DVC stage that makes this run (dvc.yaml's matrix names)."""
-        if self.method in MEMORY_FREE_RUNS:
-            return f"train-nomem@{self.method}-{self.seed}"
-        return f"train@{self.method}-{self.buffer}-{self.seed}"
-
     def describe(self) -> str:
         return f"method {self.method}, seed {self.seed}, buffer {self.buffer}"
 
 
+SWEEP_KEYS: tuple[str, ...] = ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods", "memory_free")
+
+
 @dataclass(frozen=True)
 class Sweep:
-    """params.yaml ``sweep``: which runs exist and which rows each table has."""
+    """params.yaml ``sweep``: which runs exist and which rows each table has.
+
+    ``methods`` (with memory) run at every buffer size, ``extra_methods`` (with memory) at the main
+    one, ``memory_free`` once per seed (run directory ``bs0``): :data:`BOUNDS` frame the tables, any
+    other memory-free method is an extra row. ``labels`` names every method (from the registry).
+    """
 
     seeds: tuple[int, ...]
     main_buffer: int
@@ -93,68 +91,107 @@ class Sweep:
     buffer_sizes: tuple[int, ...]
     extra_methods: tuple[str, ...]
     runs_dir: Path
+    memory_free: tuple[str, ...] = BOUNDS
+    labels: dict[str, str] = field(default_factory=dict)
+    metrics: tuple[Metric, ...] = ()  # the declared metrics (pipeline.metric), in order
 
     @classmethod
-    def from_params(cls, params: dict[str, Any]) -> Sweep:
-        check_keys(get(params, "sweep"), ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods"), "sweep")
-        seeds = tuple(get(params, "sweep.seeds"))
-        sizes = tuple(get(params, "sweep.buffer_sizes"))
-        main = get(params, "sweep.main_buffer")
+    def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Sweep:
+        check_keys(get(params, "sweep", source), SWEEP_KEYS, "sweep", source)
+        seeds = tuple(get(params, "sweep.seeds", source))
+        sizes = tuple(get(params, "sweep.buffer_sizes", source))
+        main = get(params, "sweep.main_buffer", source)
         for name, values in (("seeds", seeds), ("buffer_sizes", sizes)):
             if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-                raise ParamsError(f"params.yaml: sweep.{name} must be a non-empty list of non-negative integers, got {list(values)!r}")
+                raise ParamsError(f"{source}: sweep.{name} must be a non-empty list of non-negative integers, got {list(values)!r}")
             if len(set(values)) != len(values):
-                raise ParamsError(f"params.yaml: sweep.{name} lists a value twice: {list(values)!r}")
+                raise ParamsError(f"{source}: sweep.{name} lists a value twice: {list(values)!r}")
         if main not in sizes:
-            raise ParamsError(f"params.yaml: sweep.main_buffer ({main!r}) must be one of sweep.buffer_sizes {list(sizes)}")
-        from pipeline.train.learners import SETTINGS  # torch: imported only when params are checked
+            raise ParamsError(f"{source}: sweep.main_buffer ({main!r}) must be one of sweep.buffer_sizes {list(sizes)}")
+        from pipeline.metric import declared
+        from pipeline.train.learners import methods as registered  # torch: imported only when params are checked
 
-        methods, extra = tuple(get(params, "sweep.methods")), tuple(get(params, "sweep.extra_methods") or ())
-        for name, values in (("methods", methods), ("extra_methods", extra)):
-            if len(set(values)) != len(values):
-                twice = sorted({m for m in values if values.count(m) > 1})
-                raise ParamsError(f"params.yaml: sweep.{name} lists {', '.join(map(str, twice))} twice: {list(values)!r}")
+        known = registered()
+        lists = {name: tuple(get(params, f"sweep.{name}", source) or ()) for name in ("methods", "extra_methods", "memory_free")}
+        for name, values in lists.items():
+            twice = sorted({str(m) for m in values if values.count(m) > 1})
+            if twice:
+                raise ParamsError(f"{source}: sweep.{name} lists {', '.join(twice)} twice: {list(values)!r}")
+            want_memory = name != "memory_free"
             for m in values:
-                if m not in SETTINGS or m in MEMORY_FREE_RUNS:
-                    replay = [k for k in SETTINGS if k not in MEMORY_FREE_RUNS]
+                if m not in known:
+                    raise ParamsError(f"{source}: sweep.{name}: {clip(m)} is not a registered method; known: {', '.join(known)}")
+                if known[m].memory != want_memory:
+                    other = [k for k, spec in known.items() if spec.memory == want_memory]
                     raise ParamsError(
-                        f"params.yaml: sweep.{name}: {m!r} is not a replay method (one of {', '.join(replay)}; "
-                        "vanilla and joint always run)"
-                    )
-        if set(methods) & set(extra):
-            raise ParamsError(f"params.yaml: sweep.methods and sweep.extra_methods share {sorted(set(methods) & set(extra))}")
+                        f"{source}: sweep.{name}: {m!r} "
+                        + ("has no memory: list it in sweep.memory_free (one run per seed; an extra row)" if want_memory
+                           else "keeps a memory: list it in sweep.methods or sweep.extra_methods")
+                        + f"; sweep.{name} takes: {', '.join(other)}")
+        missing = [m for m in BOUNDS if m not in lists["memory_free"]]
+        if missing:
+            raise ParamsError(f"{source}: sweep.memory_free lacks {', '.join(missing)}: the bounds that frame the tables "
+                              f"always run (expected {', '.join(BOUNDS)} and any other memory-free method)")
+        if set(lists["methods"]) & set(lists["extra_methods"]):
+            raise ParamsError(f"{source}: sweep.methods and sweep.extra_methods share "
+                              f"{sorted(set(lists['methods']) & set(lists['extra_methods']))}")
         from pipeline.params import check_runs_dir
 
-        return cls(seeds, main, methods, sizes, extra, check_runs_dir(params))
+        return cls(seeds, main, lists["methods"], sizes, lists["extra_methods"], check_runs_dir(params, source),
+                   lists["memory_free"], {name: spec.label for name, spec in known.items()} | REFERENCE_LABELS,
+                   declared())
 
     def to_json(self) -> dict[str, Any]:
         """The sweep as ``reports/sweep.json`` records it (read back by :meth:`from_json`)."""
         return {"seeds": list(self.seeds), "main_buffer": self.main_buffer, "methods": list(self.methods),
                 "buffer_sizes": list(self.buffer_sizes), "extra_methods": list(self.extra_methods),
-                "runs_dir": str(self.runs_dir)}
+                "memory_free": list(self.memory_free), "runs_dir": str(self.runs_dir), "labels": dict(self.labels),
+                "metrics": [m.to_json() for m in self.metrics]}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Sweep:
         return cls(tuple(data["seeds"]), data["main_buffer"], tuple(data["methods"]), tuple(data["buffer_sizes"]),
-                   tuple(data["extra_methods"]), Path(data["runs_dir"]))
+                   tuple(data["extra_methods"]), Path(data["runs_dir"]), tuple(data["memory_free"]),
+                   dict(data["labels"]), tuple(Metric.from_json(m) for m in data["metrics"]))
+
+    @property
+    def summary_names(self) -> tuple[str, ...]:
+        """Every group summary of the runs (fde_avg, fde_bwt, mr_avg, ...), in declaration order."""
+        return summary_names(self.metrics)
+
+    def metric(self, key: str) -> Metric:
+        """The declared metric ``key`` (fde, mr, ...)."""
+        for m in self.metrics:
+            if m.key == key:
+                return m
+        raise KeyError(f"no metric {key!r}; declared: {', '.join(m.key for m in self.metrics)}")
+
+    def label(self, method: str) -> str:
+        """The method's name in tables and figures."""
+        return self.labels.get(method, method)
 
     @property
     def table_methods(self) -> tuple[str, ...]:
         """Rows of Tables II-III above the rule, in order: Vanilla, the replay methods, Joint."""
-        return ("vanilla", *self.methods, "joint")
+        return (BOUNDS[0], *self.methods, BOUNDS[1])
+
+    @property
+    def extra_rows(self) -> tuple[str, ...]:
+        """Rows below the rule: the extra methods with memory, then the memory-free ones other than the bounds."""
+        return (*self.extra_methods, *(m for m in self.memory_free if m not in BOUNDS))
 
     def buffer_of(self, method: str) -> int:
-        return 0 if method in MEMORY_FREE_RUNS else self.main_buffer
+        return 0 if method in self.memory_free else self.main_buffer
 
     def runs(self) -> list[RunKey]:
         """Every run the reports need, in a stable order."""
-        keys = [RunKey(m, 0, s) for m in MEMORY_FREE_RUNS for s in self.seeds]
+        keys = [RunKey(m, 0, s) for m in self.memory_free for s in self.seeds]
         keys += [RunKey(m, b, s) for m in self.methods for b in self.buffer_sizes for s in self.seeds]
         keys += [RunKey(m, self.main_buffer, s) for m in self.extra_methods for s in self.seeds]
         return keys
 
     def run_dir(self, key: RunKey) -> Path:
-        return self.runs_dir / key.method / f"bs{key.buffer}" / f"seed{key.seed}"
+        return run_dir(self.runs_dir, key.method, key.buffer, key.seed)
 
 
 @dataclass
@@ -171,19 +208,41 @@ class Results:
         return np.stack([R[name] for key, R in self.matrices.items() if key.method == method and key.buffer == buffer])
 
 
-def _read_json(path: Path, key: RunKey | None) -> dict[str, Any]:
-    how = f"; make it with `dvc repro {key.stage}`" if key else "; make it with `dvc repro reference`"
+def make_command(run_dir: Path) -> str:
+    """How to make the run in ``run_dir``: ``dvc repro <its stage>``, the stage found in DVC's own index
+    (the training stage whose outputs lie in that directory)."""
+    from pipeline.sweep.stale import SweepError, load_stages
+
+    try:
+        specs, _ = load_stages(Path.cwd())
+    except (SweepError, ImportError, OSError, ValueError) as exc:
+        return f"`dvc repro` (no DVC pipeline found here: {str(exc).splitlines()[0][:80]})"
+    except Exception as exc:  # DVC's own errors (a broken dvc.yaml) have no common base we can name lightly
+        return f"`dvc repro` (DVC could not read the pipeline: {type(exc).__name__})"
+    wanted = Path(run_dir).resolve()
+    for spec in specs:
+        if (Path.cwd() / spec.run_dir).resolve() == wanted:
+            return f"`dvc repro {spec.name}`"
+    return (f"a train stage whose outputs are {run_dir}, but dvc.yaml has none (is the method in params.yaml "
+            "sweep, and the run directory that of train.runs_dir?)")
+
+
+def _read_json(path: Path, key: RunKey | None, sweep: Sweep | None = None) -> dict[str, Any]:
+    def how() -> str:  # asks DVC's index: only on the error path
+        return (f"; make it with {make_command(sweep.run_dir(key))}" if key and sweep else
+                "; make it with `dvc repro reference`")
+
     if not path.is_file():
         what = f"missing run ({key.describe()})" if key else "missing reference predictors' metrics"
-        raise MissingRunError(f"{path}: {what}{how}")
+        raise MissingRunError(f"{path}: {what}{how()}")
     try:
         data = json.loads(path.read_text(), object_pairs_hook=_unique_keys)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise MissingRunError(f"{path}: not valid JSON ({str(exc)[:60]}){how}") from None
+        raise MissingRunError(f"{path}: not valid JSON ({str(exc)[:60]}){how()}") from None
     except _DuplicateKey as exc:
-        raise MissingRunError(f"{path}: key {exc.args[0]!r} appears twice in one object (which one counts?){how}") from None
+        raise MissingRunError(f"{path}: key {exc.args[0]!r} appears twice in one object (which one counts?){how()}") from None
     if not isinstance(data, dict):
-        raise MissingRunError(f"{path}: expected a JSON object{how}")
+        raise MissingRunError(f"{path}: expected a JSON object{how()}")
     return data
 
 
@@ -206,7 +265,8 @@ def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _matrix(data: dict[str, Any], name: str, path: Path) -> np.ndarray:
+def _matrix(data: dict[str, Any], metric: Metric, path: Path) -> np.ndarray:
+    name = metric.matrix
     rows = data.get(name)
     n = len(TASKS)
     if not isinstance(rows, list) or len(rows) != n or any(not isinstance(r, list) or len(r) != n for r in rows):
@@ -216,13 +276,14 @@ def _matrix(data: dict[str, Any], name: str, path: Path) -> np.ndarray:
             if v is not None and not _number(v):
                 raise MissingRunError(f"{path}: {name}[{r}][{c}] is {clip(v)}; expected a finite number or null "
                                       "(not evaluated)")
-            if v is not None and (v < 0 or (name != "R_FDE" and v > 1)):
-                expected = "an error (>= 0, m)" if name == "R_FDE" else "a miss rate (a fraction in [0, 1])"
-                raise MissingRunError(f"{path}: {name}[{r}][{c}] is {v!r}; expected {expected}")
+            if v is not None and (v < 0 or (metric.upper is not None and v > metric.upper)):
+                bound = f"in [0, {metric.upper:g}]" if metric.upper is not None else ">= 0"
+                raise MissingRunError(f"{path}: {name}[{r}][{c}] is {v!r}; expected {metric.label} {bound} "
+                                      f"({metric.description})")
     return np.array([[np.nan if v is None else float(v) for v in r] for r in rows])
 
 
-def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str) -> None:
+def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str, names: tuple[str, ...]) -> None:
     """Every group summary is a finite number (or null where undefined) and equals what the run's R matrices
     give (:func:`pipeline.train.metrics.group_summary`): a hand-edited summary or matrix is named. Joint's BWT is
     null (Joint learns every task at once: it has no backward transfer)."""
@@ -231,8 +292,7 @@ def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, meth
     if not isinstance(groups, dict):
         raise MissingRunError(f"{path}: 'groups' is {clip(groups)}; expected a mapping of group summaries")
     with np.errstate(all="ignore"):
-        expected = group_summary(matrices["R_FDE"], matrices["R_MR"], {g: GROUPS[g] for g in groups if g in GROUPS},
-                                 matrices["R_MR2m"])
+        expected = group_summary(matrices, {g: GROUPS[g] for g in groups if g in GROUPS})
     for group, values in groups.items():
         if group not in GROUPS:
             raise MissingRunError(f"{path}: groups.{clip(group)}: not a group (expected {', '.join(GROUPS)})")
@@ -240,8 +300,8 @@ def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, meth
             raise MissingRunError(f"{path}: groups.{group} is {clip(values)}; expected a mapping of metrics")
         for metric, value in values.items():
             where = f"{path}: groups.{group}.{metric}"
-            if metric not in METRICS:
-                raise MissingRunError(f"{where}: not a metric (expected {', '.join(METRICS)})")
+            if metric not in names:
+                raise MissingRunError(f"{where}: not a metric (expected {', '.join(names)})")
             if value is None:
                 if not (method == "joint" and metric.endswith("_bwt")) and math.isfinite(expected[group][metric]):
                     raise MissingRunError(f"{where} is null, but the R matrices give {expected[group][metric]:.6g}")
@@ -277,7 +337,7 @@ def _check_buffer(buffer: Any, key: RunKey, path: Path) -> list[dict]:
 def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str, dict[str, float | None]], list[dict]]:
     """R matrices, group summaries and buffer composition of one complete run (error if incomplete)."""
     path = sweep.run_dir(key) / "metrics.json"
-    data = _read_json(path, key)
+    data = _read_json(path, key, sweep)
     for name, expected in (("method", key.method), ("seed", key.seed)):
         if data.get(name) != expected:
             raise MissingRunError(f"{path}: holds {name} {data.get(name)!r}, expected {expected!r} ({key.describe()})")
@@ -286,12 +346,12 @@ def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str
         done = len(data.get("rows_done", []))
         raise MissingRunError(
             f"{path}: incomplete run ({key.describe()}): {done} of {len(TASKS)} tasks done, groups {', '.join(missing)} "
-            f"missing; finish it with `dvc repro {key.stage}`"
+            f"missing; finish it with {make_command(sweep.run_dir(key))}"
         )
-    matrices = {name: _matrix(data, name, path) for name in ("R_FDE", "R_MR", "R_MR2m")}
-    _check_groups(data["groups"], matrices, path, key.method)
+    matrices = {m.matrix: _matrix(data, m, path) for m in sweep.metrics}
+    _check_groups(data["groups"], matrices, path, key.method, sweep.summary_names)
     buffer_path = sweep.run_dir(key) / "buffer.json"
-    buffer = _check_buffer(_read_json(buffer_path, key).get("after_each_task", []), key, buffer_path)
+    buffer = _check_buffer(_read_json(buffer_path, key, sweep).get("after_each_task", []), key, buffer_path)
     return matrices, data["groups"], buffer
 
 
@@ -304,7 +364,7 @@ def load_results(sweep: Sweep) -> Results:
         R, groups, buffer = load_run(sweep, key)
         matrices[key] = R
         for group, values in groups.items():
-            for metric in METRICS:
+            for metric in sweep.summary_names:
                 value = values.get(metric)
                 if value is not None:
                     rows.append({"method": key.method, "buffer": key.buffer, "seed": key.seed, "group": group,
@@ -323,18 +383,18 @@ def load_results(sweep: Sweep) -> Results:
         if not isinstance(per_task, dict) or set(per_task) != set(shorts):
             raise MissingRunError(f"{ref_path}: predictor {name} must hold the tasks {', '.join(shorts)}")
         for t in shorts:
-            for k in ("fde", "mr", "mr_2m"):
+            for k in (m.key for m in sweep.metrics):
                 v = per_task[t].get(k) if isinstance(per_task[t], dict) else None
                 if not _number(v) or v < 0:
                     raise MissingRunError(f"{ref_path}: predictors.{name}.{t}.{k} is {clip(v)}; expected a finite "
                                           "number >= 0")
         for group, n in GROUPS.items():
             tasks = shorts[:n]
-            for metric, key, scale in (("fde", "fde", 1.0), ("mr", "mr", 100.0), ("mr_2m", "mr_2m", 100.0)):
-                avg = float(np.mean([per_task[t][key] for t in tasks])) * scale
-                for suffix, value in (("avg", avg), ("bwt", 0.0)):
-                    rows.append({"method": name, "buffer": 0, "seed": -1, "group": group,
-                                 "metric": f"{metric}_{suffix}", "value": value})
+            for m in sweep.metrics:
+                avg = float(np.mean([per_task[t][m.key] for t in tasks])) * m.scale
+                for summary, value in zip(m.summaries, (avg, 0.0)):
+                    rows.append({"method": name, "buffer": 0, "seed": -1, "group": group, "metric": summary,
+                                 "value": value})
     counts = ref.get("train_samples", {})
     if not isinstance(counts, dict) or any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in counts.values()):
         raise MissingRunError(f"{ref_path}: 'train_samples' must map each task to a count >= 0")

@@ -18,15 +18,11 @@ from dataclasses import dataclass, field
 import polars as pl
 from rich.table import Table as RichTable
 
-from pipeline.report.results import LABELS, MEMORY_FREE_RUNS, Sweep
+from pipeline.metric import Metric
+from pipeline.report.results import Sweep
 from pipeline.report.stats import paired
 from pipeline.tasks import GROUPS, TASKS
 
-#: Table id -> metric family and title (the paper's numbering).
-GROUP_TABLES: dict[str, tuple[str, str]] = {
-    "II": ("fde", "FDE-AVG and FDE-BWT (m)"),
-    "III": ("mr", "MR-AVG and MR-BWT (%)"),
-}
 REFERENCE_METHODS: tuple[str, ...] = ("cv", "ctra")
 
 
@@ -117,42 +113,51 @@ def _caption(confidence: float, n_seeds: int) -> str:
     )
 
 
-def group_table(key: str, values: pl.DataFrame, sweep: Sweep, confidence: float,
+def group_title(metric: Metric) -> str:
+    """"FDE-AVG and FDE-BWT (m)"; a metric the paper does not report says so."""
+    title = f"{metric.label}-AVG and {metric.label}-BWT ({metric.unit})"
+    return title if metric.table else f"{title}, not in the paper: {metric.description}"
+
+
+def group_table(metric: Metric, values: pl.DataFrame, sweep: Sweep, confidence: float,
                 groups: tuple[str, ...] = tuple(GROUPS)) -> Table:
-    """Table II (``fde``) or III (``mr``): AVG and BWT per group, main rows / extra rows / references."""
-    family, title = GROUP_TABLES[key]
-    cols = [(g, f"{family}_{kind}") for g in groups for kind in ("avg", "bwt")]
+    """AVG and BWT of ``metric`` per group (Table II: FDE, III: MR; a metric outside the paper: its key as the
+    table's id), main rows / extra rows / references."""
+    cols = [(g, s) for g in groups for s in metric.summaries]
 
     def row(method: str) -> Row:
         buffer = sweep.buffer_of(method) if method not in REFERENCE_METHODS else 0
         cells = [summarise(seeds(values, method, buffer, g, m)) for g, m in cols]
-        return Row(method, LABELS.get(method, method), cells)
+        return Row(method, sweep.label(method), cells)
 
-    sections = [[row(m) for m in sweep.table_methods], [row(m) for m in sweep.extra_methods]]
+    sections = [[row(m) for m in sweep.table_methods], [row(m) for m in sweep.extra_rows]]
     present_refs = set(values.filter(pl.col("seed") == -1)["method"].to_list())
     sections.append([row(m) for m in REFERENCE_METHODS if m in present_refs])
     sections = [s for s in sections if s]
-    mark_best(sections, {"vanilla", *sweep.methods, *sweep.extra_methods}, confidence)
-    columns = [f"{g} {family.upper()}-{kind.upper()}" for g in groups for kind in ("avg", "bwt")]
+    mark_best(sections, {"vanilla", *sweep.methods, *sweep.extra_rows}, confidence)
+    columns = [f"{g} {metric.label}-{kind}" for g in groups for kind in ("AVG", "BWT")]
     buffer_note = f"buffer size {sweep.main_buffer} (Vanilla, Joint: none)"
-    return Table(key, f"Table {key}: {title}, {buffer_note}", _caption(confidence, len(sweep.seeds)), columns, sections)
+    key = metric.table or metric.key
+    title = f"Table {key}: " if metric.table else ""
+    return Table(key, f"{title}{group_title(metric)}, {buffer_note}", _caption(confidence, len(sweep.seeds)), columns,
+                 sections)
 
 
 def buffer_table(values: pl.DataFrame, sweep: Sweep, confidence: float, train_samples: int | None,
-                 metric: str = "fde_bwt", group: str = "IV") -> Table:
-    """Table IV: Group IV BWT of the replay methods by buffer size, with the buffer-to-data ratio."""
+                 metric: Metric, group: str = "IV") -> Table:
+    """Table IV: Group IV BWT of ``metric`` (the paper: FDE) of the replay methods by buffer size, with the
+    buffer-to-data ratio."""
+    bwt = metric.summaries[1]
     rows = [
-        Row(m, LABELS.get(m, m), [summarise(seeds(values, m, b, group, metric)) for b in sweep.buffer_sizes])
+        Row(m, sweep.label(m), [summarise(seeds(values, m, b, group, bwt)) for b in sweep.buffer_sizes])
         for m in sweep.methods
     ]
     mark_best([rows], set(sweep.methods), confidence)
     def head(b: int) -> str:
         return f"{b} ({100 * b / train_samples:.1f} %)" if train_samples else str(b)
-    unit = "m" if metric.startswith("fde") else "%"
-    name = metric.replace("_", "-").upper().replace("-2M", " 2 m")
     ratio = f"; in brackets the buffer-to-data ratio over the {train_samples:,} training samples" if train_samples else ""
     return Table(
-        "IV", f"Table IV: Group {group} {name} ({unit}) by buffer size{ratio}",
+        "IV", f"Table IV: Group {group} {metric.label}-BWT ({metric.unit}) by buffer size{ratio}",
         _caption(confidence, len(sweep.seeds)), [head(b) for b in sweep.buffer_sizes], [rows],
     )
 

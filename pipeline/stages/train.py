@@ -14,14 +14,14 @@ import shutil
 from pathlib import Path
 from typing import Any, Optional
 
-import torch
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import clean_errors
+from pipeline.metric import declared
 from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
-from pipeline.params import check_data_section, check_runs_dir, ParamsError, get, load_params
+from pipeline.params import check_data_section, check_runs_dir, ParamsError, get, load_params, run_dir
 from pipeline.train.run import (
     CHECKPOINT,
     SNAPSHOT_DIR,
@@ -29,7 +29,6 @@ from pipeline.train.run import (
     StaleCheckpointError,
     TrainConfig,
     check_method,
-    default_run_dir,
     load_stream,
 )
 from pipeline.tasks import TASKS
@@ -47,7 +46,7 @@ def _snapshot_rows(params: dict[str, Any], source: str) -> tuple[int, ...]:
 @clean_errors
 def main(
     params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
-    method: str = typer.Option(..., "--method", help="vanilla, er, der, derpp, gss, agem, h2c, h2c_sp_only, h2c_cp_only or joint."),
+    method: str = typer.Option(..., "--method", help="A registered method (`h2c-report methods` lists them)."),
     seed: int = typer.Option(..., "--seed", min=0, help="Seed of model initialisation, task order and replay draws."),
     buffer_size: int = typer.Option(..., "--buffer-size", min=0, help="Total memory of the method (ignored by vanilla/joint)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
@@ -70,7 +69,7 @@ def main(
     stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
     in_channels = stream[0].train["raster"].shape[1]
     model_cfg.check_raster(*stream[0].train["raster"].shape[2:])
-    out_dir = out if out is not None else default_run_dir(check_runs_dir(p, str(params)), method, seed, buffer_size)
+    out_dir = out if out is not None else run_dir(check_runs_dir(p, str(params)), method, buffer_size, seed)
     n_parameters = count_parameters(HeatmapPredictor(model_cfg, in_channels))
     Console().print(f"HeatmapPredictor: {n_parameters:,} parameters, {in_channels} raster channels", highlight=False)
     used = {
@@ -95,11 +94,12 @@ def main(
         shutil.rmtree(out_dir / SNAPSHOT_DIR, ignore_errors=True)
         summary = run().execute()
     table = Table(title=f"{method} seed {seed} buffer {buffer_size}: after T{summary['rows_done'][-1] + 1}")
-    for column in ("task", "FDE (m)", "MR", "MR 2 m"):
-        table.add_column(column)
+    table.add_column("task")
+    for m in declared():
+        table.add_column(f"{m.label} ({m.unit})")
     last = summary["rows_done"][-1]
     for i, short in enumerate(summary["tasks"][: last + 1]):
-        table.add_row(short, *(f"{summary[name][last][i]:.3f}" for name in ("R_FDE", "R_MR", "R_MR2m")))
+        table.add_row(short, *(f"{m.scale * summary[m.matrix][last][i]:.3f}" for m in declared()))
     Console().print(table)
     Console().print(f"run directory: {out_dir}")
 

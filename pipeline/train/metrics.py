@@ -6,6 +6,10 @@ are math angles in that (x, y) frame (rad); speeds are m/s.
 Result matrices: ``R[c, i]`` (numpy float, ``[n_tasks, n_tasks]``) is the metric on the test set of task
 i after training on tasks 0..c (0-based), NaN above the diagonal (not yet seen). ``R_mr`` holds miss
 *fractions* in [0, 1]; :func:`group_summary` reports MR in percent, like the paper's tables.
+
+The metrics are declared here once (:data:`FDE`, :data:`MISS_RATE`, :data:`MISS_RATE_2M`,
+:class:`pipeline.metric.Metric`); :func:`evaluate` and :func:`group_summary` iterate over
+:func:`pipeline.metric.declared`.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from h2c.interface import Batch
+from pipeline.metric import Metric, declared, register_metric
 from pipeline.train.model import N_ENDPOINTS, decode_endpoints
 from pipeline.tasks import GROUPS, TASKS
 
@@ -70,6 +75,19 @@ def miss_2m(endpoints: Tensor, target: Tensor) -> Tensor:
     return fde(endpoints, target) > MISS_2M
 
 
+FDE = register_metric(Metric(
+    "fde", "R_FDE", "FDE", "m", 1.0, table="II", description="minimum over the 6 endpoints of the distance to the label",
+    per_sample=lambda ends, batch: fde(ends, batch["target"])))
+MISS_RATE = register_metric(Metric(
+    "mr", "R_MR", "MR", "%", 100.0, upper=1.0, table="III",
+    description="share of samples with no endpoint in the INTERACTION box around the label",
+    per_sample=lambda ends, batch: miss_box(ends, batch["target"], batch["speed_final"], batch["heading_final"])))
+MISS_RATE_2M = register_metric(Metric(
+    "mr_2m", "R_MR2m", "MR (2 m)", "%", 100.0, upper=1.0,
+    description="the public code's miss rate: share of samples whose FDE exceeds 2 m",
+    per_sample=lambda ends, batch: miss_2m(ends, batch["target"])))
+
+
 def _batches(data: Batch | Iterable[Batch], batch_size: int) -> Iterable[Batch]:
     """``data`` itself when it is an iterable of batches; a whole-set Batch split into ``batch_size`` rows."""
     if not isinstance(data, Mapping):
@@ -88,30 +106,29 @@ def evaluate(
     """Mean metrics of ``model`` over a test set: batches (each with the loader's batch keys) or one whole-set Batch.
 
     A whole-set Batch is evaluated ``batch_size`` rows at a time; each batch is moved to ``device``
-    (default: the model's). Returns ``{"fde": m, "mr": fraction, "mr_2m": fraction, "n": samples}`` with FDE
-    (m) averaged over samples, ``mr`` the paper's box miss rate (:func:`miss_box`) and ``mr_2m`` the public
-    code's (:func:`miss_2m`), both in [0, 1]. Runs under ``torch.no_grad`` in eval mode and restores the
-    model's previous train/eval mode.
+    (default: the model's). Returns ``{<metric key>: mean of its per-sample values, "n": samples}`` for
+    every declared metric (FDE in m; the miss rates as fractions in [0, 1]). Runs under ``torch.no_grad``
+    in eval mode and restores the model's previous train/eval mode.
     """
     device = device if device is not None else next(model.parameters()).device
+    metrics = declared()
     was_training = model.training
     model.eval()
-    total_fde, total_mr, total_mr2, n = 0.0, 0, 0, 0
+    totals: dict[str, float | int] = {m.key: 0 for m in metrics}
+    n = 0
     try:
         with torch.no_grad():
             for batch in _batches(data, batch_size):
                 batch = {key: value.to(device) for key, value in batch.items()}
                 ends = decode_endpoints(model(batch), k=k)
-                target = batch["target"]
-                total_fde += float(fde(ends, target).sum())
-                total_mr += int(miss_box(ends, target, batch["speed_final"], batch["heading_final"]).sum())
-                total_mr2 += int(miss_2m(ends, target).sum())
-                n += target.shape[0]
+                for m in metrics:
+                    totals[m.key] += m.per_sample(ends, batch).sum().item()  # misses: an exact integer count
+                n += batch["target"].shape[0]
     finally:
         model.train(was_training)
     if n == 0:
         raise ValueError("evaluate: the test set is empty")
-    return {"fde": total_fde / n, "mr": total_mr / n, "mr_2m": total_mr2 / n, "n": n}
+    return {**{key: total / n for key, total in totals.items()}, "n": n}
 
 
 # -- continual result matrices ----------------------------------------------------------------------
@@ -145,27 +162,12 @@ def bwt(R: np.ndarray, n: int) -> float:
     return float(np.mean(R[n - 1, idx] - R[idx, idx]))
 
 
-def group_summary(
-    R_fde: np.ndarray,
-    R_mr: np.ndarray,
-    groups: Mapping[str, int] = GROUPS,
-    R_mr_2m: np.ndarray | None = None,
-) -> dict[str, dict[str, float]]:
-    """``{group: {fde_avg, fde_bwt, mr_avg, mr_bwt}}`` for each group (a prefix of ``groups[g]`` tasks).
-
-    FDE values in metres; ``R_mr`` holds fractions and the MR values are returned in percent (x 100),
-    as in the paper's tables. With ``R_mr_2m`` (fractions; the public code's 2 m miss rate) each group
-    also gets ``mr_2m_avg`` and ``mr_2m_bwt`` (percent). Groups longer than the matrices are an error;
-    pass only the groups whose last row is filled.
+def group_summary(R: Mapping[str, np.ndarray], groups: Mapping[str, int] = GROUPS) -> dict[str, dict[str, float]]:
+    """``{group: {<key>_avg, <key>_bwt, ...}}`` for each group (a prefix of ``groups[g]`` tasks) and each declared
+    metric whose matrix ``R`` holds (``R``: matrix name -> result matrix): ``scale`` x AVG and x BWT, in the
+    metric's unit (FDE in m; MR in percent, as the paper's tables). Groups longer than the matrices are an
+    error; pass only the groups whose last row is filled.
     """
-    out: dict[str, dict[str, float]] = {}
-    for name, n in groups.items():
-        out[name] = {
-            "fde_avg": avg(R_fde, n),
-            "fde_bwt": bwt(R_fde, n),
-            "mr_avg": 100.0 * avg(R_mr, n),
-            "mr_bwt": 100.0 * bwt(R_mr, n),
-        }
-        if R_mr_2m is not None:
-            out[name] |= {"mr_2m_avg": 100.0 * avg(R_mr_2m, n), "mr_2m_bwt": 100.0 * bwt(R_mr_2m, n)}
-    return out
+    metrics = [m for m in declared() if m.matrix in R]
+    return {name: {s: m.scale * f(R[m.matrix], n) for m in metrics for s, f in zip(m.summaries, (avg, bwt))}
+            for name, n in groups.items()}

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from h2c.interface import Batch
-from pipeline.train import metrics
+from pipeline.metric import declared
 
 #: Frame period (s) and prediction horizon (steps of it) of the data contract.
 DT = 0.1
@@ -64,17 +64,11 @@ LABELS: dict[str, str] = {"cv": "CV (const. velocity)", "ctra": "CTRA"}
 
 
 def evaluate_reference(name: str, data: Batch) -> dict[str, float]:
-    """Mean metrics of reference ``name`` over a test set: ``{"fde": m, "mr": fraction, "mr_2m": fraction, "n"}``."""
+    """Mean of every declared metric of reference ``name`` over a test set: ``{"fde": m, "mr": fraction, ..., "n"}``."""
     if name not in REFERENCES:
         raise ValueError(f"unknown reference predictor {name!r}; known: {', '.join(REFERENCES)}")
     n = data["target"].shape[0]
     if n == 0:
         raise ValueError("evaluate_reference: the test set is empty")
     ends = REFERENCES[name](data)
-    target = data["target"]
-    return {
-        "fde": float(metrics.fde(ends, target).mean()),
-        "mr": float(metrics.miss_box(ends, target, data["speed_final"], data["heading_final"]).float().mean()),
-        "mr_2m": float(metrics.miss_2m(ends, target).float().mean()),
-        "n": n,
-    }
+    return {**{m.key: float(m.per_sample(ends, data).float().mean()) for m in declared()}, "n": n}

@@ -2,8 +2,8 @@
 
 Protocol (paper): Adam, one pass per task (``epochs_per_task``), batches of ``batch_size``;
 after task c the model is evaluated on the test sets (val split) of tasks 1..c, filling row c
-of the matrices ``R_FDE``, ``R_MR`` (paper's box miss rate) and ``R_MR2m`` (public code's
-2 m miss rate). Groups I-IV are prefixes of the stream, so one sequential run yields all four.
+of the result matrix of every declared metric (:mod:`pipeline.metric`: ``R_FDE``, ``R_MR``, the
+paper's box miss rate, and ``R_MR2m``, the public code's 2 m miss rate). Groups I-IV are prefixes of the stream, so one sequential run yields all four.
 
 Randomness, so that groups are prefixes of one run and a resumed run equals an uninterrupted
 one: every stream is seeded from ``(seed, purpose, index)`` through numpy's ``SeedSequence``:
@@ -55,7 +55,7 @@ import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -66,10 +66,11 @@ from rich.progress import Progress
 from torch import Tensor, nn
 
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat, select
+from pipeline.metric import declared
 from pipeline.train import metrics
 from pipeline.errors import InputError, cut
 from pipeline.io import atomic_path, write_json
-from pipeline.train.learners import MEMORY_FREE, METHODS, SETTINGS, make_learner
+from pipeline.train.learners import get_method, make_learner
 from pipeline.data.loader import SampleFileError, load_samples
 from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, check_keys, get, number
@@ -81,11 +82,6 @@ from pipeline.tasks import GROUPS, TASKS, Task
 ID_STRIDE = 10_000_000
 #: Offset of the test rows inside a task's id range.
 TEST_OFFSET = ID_STRIDE // 2
-JOINT = "joint"
-#: Every method a run accepts: the learners of :func:`pipeline.train.learners.make_learner` plus Joint.
-RUN_METHODS: tuple[str, ...] = (*METHODS, JOINT)
-#: Matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`.
-MATRICES: dict[str, str] = {"R_FDE": "fde", "R_MR": "mr", "R_MR2m": "mr_2m"}
 CHECKPOINT = "checkpoint.pt"
 #: Per-run wall times and provenance: committed, not a DVC output (it varies between identical runs).
 TIMING = "timing.json"
@@ -111,21 +107,17 @@ TRAIN_KEYS: tuple[str, ...] = (
 class TrainConfig:
     """The training protocol (params.yaml ``train:``) and one method's settings (``methods.<method>:``).
 
-    ``alpha``, ``beta``, ``compare`` and ``replay_batch`` come from the method's own entry; a setting the
-    method does not read (:data:`pipeline.train.learners.SETTINGS`) is 0, so that editing one method's
-    entry changes only that method's runs.
+    ``settings`` holds exactly the settings the method declares (:mod:`pipeline.train.learners.registry`),
+    so that editing one method's entry changes only that method's runs.
     """
 
     lr: float
     batch_size: int
     epochs_per_task: int
-    alpha: float
-    beta: float
-    compare: int
-    replay_batch: int
     device: str
     eval_batch_size: int
     threads: int
+    settings: dict[str, float | int] = field(default_factory=dict)
 
     @classmethod
     def from_params(cls, params: dict[str, Any], method: str, source: str = "params.yaml") -> TrainConfig:
@@ -135,31 +127,33 @@ class TrainConfig:
         did-you-mean), then missing ones, then values (types and ranges; ``train.device`` must be a
         device this torch can use).
         """
-        if method not in SETTINGS:
-            raise ParamsError(f"unknown method {method!r}; known methods: {', '.join(SETTINGS)}")
+        try:
+            spec = get_method(method)
+        except ValueError as exc:
+            raise ParamsError(f"{source}: {exc}") from None
         check_keys(get(params, "train", source), TRAIN_KEYS, "train", source)
         # a method without settings (vanilla, joint) may omit its entry
         entry = params.get("methods", {}).get(method) if isinstance(params.get("methods"), dict) else None
-        if entry is None and SETTINGS[method]:
+        if entry is None and spec.settings:
             get(params, f"methods.{method}", source)  # raises: missing key
-        check_keys(entry or {}, SETTINGS[method], f"methods.{method}", source)
-        protocol = ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads")
-        raw = {name: get(params, f"train.{name}", source) for name in protocol}
-        raw |= {name: get(params, f"methods.{method}.{name}", source) for name in SETTINGS[method]}
-        values: dict[str, Any] = {"alpha": 0, "beta": 0, "compare": 0, "replay_batch": 0}  # unread settings: 0
-        for name, value in raw.items():
-            key = f"train.{name}" if name in protocol else f"methods.{method}.{name}"
+        check_keys(entry or {}, spec.setting_names, f"methods.{method}", source)
+        values: dict[str, Any] = {}
+        for name in ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads"):
+            value, key = get(params, f"train.{name}", source), f"train.{name}"
             if name == "device":
                 check_device(value, source)
                 values[name] = value
             elif name == "lr":
                 values[name] = number(value, key, low=0.0, low_open=True, high=1.0, source=source)
-            elif name in ("alpha", "beta"):
-                values[name] = number(value, key, low=0.0, source=source)
             elif name == "threads":  # more threads than CPUs: spin-waits, or a MemoryError for thousands
                 values[name] = number(value, key, integer=True, low=1, high=os.cpu_count() or 1, source=source)
             else:
                 values[name] = number(value, key, integer=True, low=1, source=source)
+        values["settings"] = {
+            s.name: number(get(params, f"methods.{method}.{s.name}", source), f"methods.{method}.{s.name}",
+                           integer=s.kind is int, low=s.low, low_open=s.low_open, high=s.high, source=source)
+            for s in spec.settings
+        }
         return cls(**values)
 
 
@@ -201,9 +195,7 @@ class TaskData:
 
 def check_method(method: str, buffer_size: int) -> None:
     """Clear errors before any data is loaded: unknown method, or no memory for a replay method."""
-    if method not in RUN_METHODS:
-        raise ValueError(f"unknown method {method!r}; known methods: {', '.join(RUN_METHODS)}")
-    if method not in MEMORY_FREE and method != JOINT and buffer_size <= 0:
+    if get_method(method).memory and buffer_size <= 0:
         raise ValueError(f"method {method!r} replays a memory: buffer size must be positive, got {buffer_size}")
 
 
@@ -248,10 +240,6 @@ def load_stream(samples_dir: Path, n_tasks: int) -> list[TaskData]:
     return stream
 
 
-def default_run_dir(runs_dir: Path, method: str, seed: int, buffer_size: int) -> Path:
-    return Path(runs_dir) / method / f"bs{buffer_size}" / f"seed{seed}"
-
-
 def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
     """A 63-bit seed that depends only on ``(seed, purpose, index)``."""
     return int(np.random.SeedSequence([seed, purpose, index]).generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
@@ -285,7 +273,7 @@ class _Unit:
 
 
 def _units(method: str, seed: int, n_tasks: int) -> list[_Unit]:
-    if method != JOINT:
+    if not get_method(method).joint:
         return [
             _Unit(i, (i,), derive_seed(seed, _SHUFFLE, i), False, f"T{i + 1} {TASKS[i].short}") for i in range(n_tasks)
         ]
@@ -418,6 +406,8 @@ class Run:
         self.show_progress = progress
         self.snapshots = frozenset(snapshots)
         self.device = check_device(cfg.device)
+        #: result matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`
+        self.matrices = {m.matrix: m.key for m in declared()}
         self.n = len(stream)
         self.units = _units(method, seed, self.n)
         self.identity = {
@@ -435,18 +425,8 @@ class Run:
         torch.manual_seed(derive_seed(self.seed, _MODEL))
         model = self.model_factory().to(self.device)
         generator = torch.Generator().manual_seed(derive_seed(self.seed, _LEARNER))
-        return make_learner(
-            "vanilla" if self.method == JOINT else self.method,
-            model,
-            self.loss_fn,
-            lr=self.cfg.lr,
-            generator=generator,
-            buffer_size=self.buffer_size,
-            alpha=self.cfg.alpha,
-            beta=self.cfg.beta,
-            replay_batch=self.cfg.replay_batch,
-            compare=self.cfg.compare,
-        )
+        return make_learner(self.method, model, self.loss_fn, lr=self.cfg.lr, generator=generator,
+                            buffer_size=self.buffer_size, settings=dict(self.cfg.settings))
 
     def _checkpoint_state(self, learner: Learner, done: int) -> dict[str, Any]:
         return {
@@ -531,8 +511,8 @@ class Run:
                                                  for r in rows) or len(set(rows)) != len(rows):
             return f"not a consistent checkpoint: units {cut(repr(rows), 60)} is not a list of distinct task rows"
         R = state["R"]
-        if not isinstance(R, dict) or set(R) != set(MATRICES):
-            return f"not a consistent checkpoint: R must hold the matrices {', '.join(sorted(MATRICES))}"
+        if not isinstance(R, dict) or set(R) != set(self.matrices):
+            return f"not a consistent checkpoint: R must hold the matrices {', '.join(sorted(self.matrices))}"
         for name, m in R.items():
             k = m.shape[0] if isinstance(m, torch.Tensor) and m.ndim == 2 else 0
             if not k or m.shape != (k, k) or not m.is_floating_point() or any(r >= k for r in rows):
@@ -582,7 +562,7 @@ class Run:
             return self._execute()
 
     def _execute(self) -> dict[str, Any]:
-        self.R = {name: torch.full((self.n, self.n), float("nan"), dtype=torch.float64) for name in MATRICES}
+        self.R = {name: torch.full((self.n, self.n), float("nan"), dtype=torch.float64) for name in self.matrices}
         self.wall: list[dict[str, float]] = []
         self.composition: list[dict[str, Any]] = []
         self.snapshot_weights: dict[str, dict[str, Tensor]] = {}  # file name -> weights, kept in the checkpoint
@@ -640,7 +620,7 @@ class Run:
         """Row ``row`` of the R matrices: the model on the test sets of tasks 1..row+1."""
         for i in range(row + 1):
             result = metrics.evaluate(model, self.stream[i].test, batch_size=self.cfg.eval_batch_size, device=self.device)
-            bad = [key for key in MATRICES.values() if not math.isfinite(float(result[key]))]
+            bad = [key for key in self.matrices.values() if not math.isfinite(float(result[key]))]
             if bad:
                 ids = _non_finite_samples(model, self.stream[i].test, self.cfg.eval_batch_size, self.device)
                 raise NonFiniteError(
@@ -648,7 +628,7 @@ class Run:
                     f"{', '.join(bad)} on the test set of T{i + 1} {self.stream[i].task.short} (sample ids "
                     f"{_ids_text(ids) if len(ids) else 'none found'}); the run stops, its last checkpoint is kept"
                 )
-            for name, key in MATRICES.items():
+            for name, key in self.matrices.items():
                 self.R[name][row, i] = float(result[key])
 
     def _composition(self, learner: Learner, row: int) -> dict[str, Any]:
@@ -660,7 +640,7 @@ class Run:
         rows = {u.row for u in self.units[:done]}
         done_groups = {name: size for name, size in GROUPS.items() if size - 1 in rows}
         R = {name: m.numpy() for name, m in self.R.items()}
-        groups = metrics.group_summary(R["R_FDE"], R["R_MR"], done_groups, R["R_MR2m"]) if done_groups else {}
+        groups = metrics.group_summary(R, done_groups) if done_groups else {}
         summary = {
             "method": self.method,
             "seed": self.seed,

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from h2c.buffers import MemoryBuffer
 from h2c.grads import flat_grad, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat
+from pipeline.train.learners.registry import REPLAY_BATCH, register
 
 
 def project(g: Tensor, g_ref: Tensor) -> Tensor:
@@ -31,6 +32,7 @@ def project(g: Tensor, g_ref: Tensor) -> Tensor:
     return g - coef * g_ref
 
 
+@register("agem", label="A-GEM", settings=(REPLAY_BATCH,))
 class AGEM(Learner):
     """Gradient of the new batch, projected so it does not increase the loss on a memory sample."""
 

@@ -7,8 +7,10 @@ from torch import Tensor, nn
 from h2c.interface import Batch, LossFn, batch_size, concat
 from h2c.loss import LOGITS_INIT, distillation_error
 from pipeline.train.learners._replay import ReservoirLearner
+from pipeline.train.learners.registry import ALPHA, REPLAY_BATCH, register
 
 
+@register("der", label="DER", settings=(ALPHA, REPLAY_BATCH))
 class DER(ReservoirLearner):
     """``mean task loss(new) + alpha * MSE(logits(replay), stored logits)``.
 

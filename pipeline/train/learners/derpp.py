@@ -7,8 +7,10 @@ from torch import Tensor, nn
 from h2c.interface import Batch, LossFn
 from h2c.loss import LOGITS_INIT, distillation_error
 from pipeline.train.learners.der import DER
+from pipeline.train.learners.registry import ALPHA, BETA, REPLAY_BATCH, register
 
 
+@register("derpp", label="DER++", settings=(ALPHA, BETA, REPLAY_BATCH))
 class DERPP(DER):
     """``DER loss + beta * mean task loss(replay2)``, all three parts in one forward."""
 

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 from h2c.interface import Batch, concat
 from pipeline.train.learners._replay import ReservoirLearner
+from pipeline.train.learners.registry import REPLAY_BATCH, register
 
 
+@register("er", label="ER", settings=(REPLAY_BATCH,))
 class ER(ReservoirLearner):
     """Task loss on ``concat(new, replay)`` in one forward/backward, then reservoir insertion.
 

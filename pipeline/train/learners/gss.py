@@ -24,8 +24,10 @@ from torch import nn
 from h2c.buffers import SeparationBuffer, separation_scores_from_gram
 from h2c.grads import sample_grads, write_grad
 from h2c.interface import Batch, Learner, LossFn, batch_size, concat
+from pipeline.train.learners.registry import COMPARE, REPLAY_BATCH, register
 
 
+@register("gss", label="GSS", settings=(COMPARE, REPLAY_BATCH))
 class GSS(Learner):
     """Separation-buffer memory, replay mixed into the batch."""
 

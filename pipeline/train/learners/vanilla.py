@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 from h2c.interface import Batch, Learner
+from pipeline.train.learners.registry import register
 
 
+@register("joint", label="Joint", memory=False, joint=True)
+@register("vanilla", label="Vanilla", memory=False)
 class Vanilla(Learner):
     """One Adam step on the mean task loss of each incoming batch; no memory."""
 
