@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup repro test bench test-pythons check-python
+.PHONY: setup repro test test-fast bench test-pythons check-python
 
 setup: $(STAMP)
 
@@ -38,8 +38,13 @@ repro: $(STAMP)
 	. $(VENV)/bin/activate && h2c-stage sweep $(if $(WORKERS),--workers $(WORKERS)) $(SWEEP_ARGS) && dvc repro && \
 	h2c-report readme
 
+# the suite on every core (pytest-xdist; the end-to-end modules share one tiny repository on one worker)
 test: $(STAMP)
-	. $(VENV)/bin/activate && python -m pytest
+	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadgroup
+
+# the edit-test loop: everything but the tests marked slow (DVC repositories, every map simulated)
+test-fast: $(STAMP)
+	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadgroup -m "not slow"
 
 # the test suite on every Python 3.11-3.13 found (PATH, then pyenv), each in a fresh clone of HEAD; for a
 # maintainer before a release (CI tests 3.11 only: its time limit)

@@ -3,47 +3,52 @@
 # Every stage declares exactly the params it reads: a run depends on its own method's entry `methods.<m>`.
 stages:
   simulate:
-    foreach: ${scenarios}
+    foreach: ${stream}
     do:
-      cmd: python -m pipeline.stages.simulate --scenario ${item}
+      cmd: python -m pipeline.stages.simulate --scenario ${key}
       deps:
+        - pipeline/sim/config.py
+        - pipeline/sim/tables.py
+        - pipeline/sim/traffic.py
         - pipeline/sim/simulate.py
         - pipeline/sim/routes.py
         - pipeline/data/maps.py
         - pipeline/data/interaction.py
         - pipeline/stages/simulate.py
         - pipeline/runenv.py
-        - ${data.maps_dir}/${item}.osm
+        - ${data.maps_dir}/${key}.osm
       params:
+        - stream.${key}
         - data.maps_dir
         - simulate
       outs:
-        - ${simulate.out_dir}/train/${item}_train.csv
-        - ${simulate.out_dir}/val/${item}_val.csv
+        - ${simulate.out_dir}/train/${key}_train.csv
+        - ${simulate.out_dir}/val/${key}_val.csv
 
   tracks:
     # Fig. 5, the scenarios: one figure per scenario, the training tracks over the map, coloured by speed (reports/tracks/).
-    foreach: ${scenarios}
+    foreach: ${stream}
     do:
-      cmd: python -m pipeline.stages.tracks --scenario ${item}
+      cmd: python -m pipeline.stages.tracks --scenario ${key}
       deps:
         - pipeline/report/tracks.py
         - pipeline/sim/quality.py
         - pipeline/sim/routes.py
         - pipeline/stages/tracks.py
-        - ${data.maps_dir}/${item}.osm
-        - ${data.raw_root}/train/${item}_train.csv
+        - ${data.maps_dir}/${key}.osm
+        - ${data.raw_root}/train/${key}_train.csv
       params:
+        - stream
         - data.raw_root
         - data.maps_dir
       outs:
-        - reports/tracks/${item}.png:
+        - reports/tracks/${key}.png:
             cache: false
 
   preprocess:
-    foreach: ${scenarios}
+    foreach: ${stream}
     do:
-      cmd: python -m pipeline.stages.preprocess --scenario ${item}
+      cmd: python -m pipeline.stages.preprocess --scenario ${key}
       deps:
         - pipeline/data/interaction.py
         - pipeline/data/samples.py
@@ -52,17 +57,18 @@ stages:
         - pipeline/data/maps.py
         - pipeline/stages/preprocess.py
         - pipeline/runenv.py
-        - ${data.raw_root}/train/${item}_train.csv
-        - ${data.raw_root}/val/${item}_val.csv
-        - ${data.maps_dir}/${item}.osm
+        - ${data.raw_root}/train/${key}_train.csv
+        - ${data.raw_root}/val/${key}_val.csv
+        - ${data.maps_dir}/${key}.osm
       params:
+        - stream.${key}
         - data.raw_root
         - data.maps_dir
         - data.samples_dir
         - preprocess
       outs:
-        - ${data.samples_dir}/train/${item}.parquet
-        - ${data.samples_dir}/val/${item}.parquet
+        - ${data.samples_dir}/train/${key}.parquet
+        - ${data.samples_dir}/val/${key}.parquet
 
   reference:
     cmd: python -m pipeline.stages.reference --out ${train.runs_dir}/reference/metrics.json
@@ -72,23 +78,10 @@ stages:
       - pipeline/data/loader.py
       - pipeline/stages/reference.py
       - pipeline/runenv.py
-      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
-      - ${data.samples_dir}/val/DR_USA_Roundabout_FT.parquet
-      - ${data.samples_dir}/val/DR_CHN_Roundabout_LN.parquet
-      - ${data.samples_dir}/val/DR_CHN_Merging_ZS2.parquet
-      - ${data.samples_dir}/val/DR_DEU_Roundabout_OF.parquet
-      - ${data.samples_dir}/val/DR_USA_Intersection_EP0.parquet
-      - ${data.samples_dir}/val/DR_USA_Intersection_GL.parquet
-      - ${data.samples_dir}/val/DR_CHN_Merging_ZS0.parquet
-      - ${data.samples_dir}/train/DR_USA_Intersection_MA.parquet
-      - ${data.samples_dir}/train/DR_USA_Roundabout_FT.parquet
-      - ${data.samples_dir}/train/DR_CHN_Roundabout_LN.parquet
-      - ${data.samples_dir}/train/DR_CHN_Merging_ZS2.parquet
-      - ${data.samples_dir}/train/DR_DEU_Roundabout_OF.parquet
-      - ${data.samples_dir}/train/DR_USA_Intersection_EP0.parquet
-      - ${data.samples_dir}/train/DR_USA_Intersection_GL.parquet
-      - ${data.samples_dir}/train/DR_CHN_Merging_ZS0.parquet
+      - ${data.samples_dir}/val
+      - ${data.samples_dir}/train
     params:
+      - stream
       - data.samples_dir
     metrics:
       - ${train.runs_dir}/reference/metrics.json:
@@ -110,23 +103,11 @@ stages:
       - pipeline/data/loader.py
       - pipeline/stages/train.py
       - pipeline/runenv.py
-      - ${data.samples_dir}/train/DR_USA_Intersection_MA.parquet
-      - ${data.samples_dir}/train/DR_USA_Roundabout_FT.parquet
-      - ${data.samples_dir}/train/DR_CHN_Roundabout_LN.parquet
-      - ${data.samples_dir}/train/DR_CHN_Merging_ZS2.parquet
-      - ${data.samples_dir}/train/DR_DEU_Roundabout_OF.parquet
-      - ${data.samples_dir}/train/DR_USA_Intersection_EP0.parquet
-      - ${data.samples_dir}/train/DR_USA_Intersection_GL.parquet
-      - ${data.samples_dir}/train/DR_CHN_Merging_ZS0.parquet
-      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
-      - ${data.samples_dir}/val/DR_USA_Roundabout_FT.parquet
-      - ${data.samples_dir}/val/DR_CHN_Roundabout_LN.parquet
-      - ${data.samples_dir}/val/DR_CHN_Merging_ZS2.parquet
-      - ${data.samples_dir}/val/DR_DEU_Roundabout_OF.parquet
-      - ${data.samples_dir}/val/DR_USA_Intersection_EP0.parquet
-      - ${data.samples_dir}/val/DR_USA_Intersection_GL.parquet
-      - ${data.samples_dir}/val/DR_CHN_Merging_ZS0.parquet
+      - ${data.samples_dir}/train
+      - ${data.samples_dir}/val
     params:
+      - stream
+      - groups
       - data.samples_dir
       - model
       - train
@@ -149,6 +130,8 @@ stages:
     cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size ${sweep.main_buffer} --seed ${item.seed} --restart-stale
     deps: *train_deps
     params:
+      - stream
+      - groups
       - data.samples_dir
       - model
       - train
@@ -172,6 +155,8 @@ stages:
     cmd: python -m pipeline.stages.train --method ${item.method} --buffer-size 0 --seed ${item.seed} --restart-stale
     deps: *train_deps
     params:
+      - stream
+      - groups
       - data.samples_dir
       - model
       - train
@@ -200,16 +185,20 @@ stages:
       - pipeline/train/model.py
       - pipeline/stages/aggregate.py
       - data/paper_results.json
-      - ${data.maps_dir}/DR_USA_Intersection_MA.osm
+      - ${data.maps_dir}
       - ${train.runs_dir}
-      - ${data.samples_dir}/val/DR_USA_Intersection_MA.parquet
+      - ${data.samples_dir}/val
     params:
+      - stream
+      - groups
       - sweep
       - report
-      - data.samples_dir
-      - data.maps_dir
-      - train.runs_dir
-      - train.snapshots
+      - data
+      - simulate.out_dir
+      - simulate.profile
+      - simulate.seed
+      - preprocess.raster_resolution
+      - train
       - model
     metrics:
       - reports/metrics.json:

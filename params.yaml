@@ -1,14 +1,17 @@
 # All knobs of the pipeline. Each DVC stage declares exactly the keys it reads.
-# The task stream T1..T8 of the paper (Table I order); DVC makes one simulate/preprocess stage per entry.
-scenarios:
-  - DR_USA_Intersection_MA
-  - DR_USA_Roundabout_FT
-  - DR_CHN_Roundabout_LN
-  - DR_CHN_Merging_ZS2
-  - DR_DEU_Roundabout_OF
-  - DR_USA_Intersection_EP0
-  - DR_USA_Intersection_GL
-  - DR_CHN_Merging_ZS0
+# The task stream T1..Tn in order (the paper's Table I): scenario -> its short name and kind. DVC makes one
+# simulate/tracks/preprocess stage per entry; reorder, remove or add scenarios here (README, "Another task stream").
+stream:
+  DR_USA_Intersection_MA: {short: MA, kind: intersection}
+  DR_USA_Roundabout_FT: {short: FT, kind: roundabout}
+  DR_CHN_Roundabout_LN: {short: LN, kind: roundabout}
+  DR_CHN_Merging_ZS2: {short: ZS2, kind: merging}
+  DR_DEU_Roundabout_OF: {short: OF, kind: roundabout}
+  DR_USA_Intersection_EP0: {short: EP0, kind: intersection}
+  DR_USA_Intersection_GL: {short: GL, kind: intersection}
+  DR_CHN_Merging_ZS0: {short: ZS0, kind: merging}
+# Groups (Tables II-III): the number of leading tasks each spans, or their short names (a prefix of the stream).
+groups: {I: 5, II: 6, III: 7, IV: 8}
 
 data:
   # Root of INTERACTION v1.2-format tracks: <raw_root>/train/<SCENARIO>_train.csv, <raw_root>/val/<SCENARIO>_val.csv.

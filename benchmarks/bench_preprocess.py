@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.params import get, load_params
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _simulate(raw: Path, maps_dir: Path, scenario: str, short: str, section: dict, profile: dict, queue: mp.Queue) -> None:
     from pipeline.data.interaction import write_tracks
     from pipeline.data.maps import load_scenario_map
-    from pipeline.sim.simulate import SimConfig, simulate_scenario
+    from pipeline.sim.config import SimConfig
+    from pipeline.sim.simulate import simulate_scenario
 
     out = simulate_scenario(load_scenario_map(maps_dir, scenario), scenario, profile["train_samples"][short],
                             profile["val_cases"][short], int(section["seed"]), SimConfig.from_params(section, task=short))
@@ -108,7 +109,7 @@ def main(
     p = load_params(params)
     prof = get(p, f"simulate.profiles.{profile}")
     maps_dir = ROOT / get(p, "data.maps_dir")
-    tasks = [t for t in TASKS if not only or t.short in only]
+    tasks = [t for t in PAPER_STREAM.tasks if not only or t.short in only]
     console = Console()
     with tempfile.TemporaryDirectory(prefix="h2c-bench-") as tmp:
         work = keep or Path(tmp)

@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.params import get, load_params
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +39,8 @@ import json, sys, time
 from pathlib import Path
 from pipeline.data.interaction import write_tracks
 from pipeline.data.maps import load_scenario_map
-from pipeline.sim.simulate import SimConfig, simulate_scenario
+from pipeline.sim.config import SimConfig
+from pipeline.sim.simulate import simulate_scenario
 maps_dir, scenario, n_train, n_val, seed, section, out = sys.argv[1:8]
 lmap = load_scenario_map(maps_dir, scenario)
 cfg = SimConfig.from_params(json.loads(section))
@@ -96,7 +97,7 @@ def main(
     counts = get(p, f"simulate.profiles.{profile}")
     seed = int(get(p, "simulate.seed"))
     maps_dir = (ROOT / get(p, "data.maps_dir")).resolve()
-    tasks = [t for t in TASKS if not only or t.short in only]
+    tasks = [t for t in PAPER_STREAM.tasks if not only or t.short in only]
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
     columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4")

@@ -1,7 +1,30 @@
-"""The task stream of the paper (Table I) and its groups."""
+"""The task stream and its groups, as params.yaml ``stream`` and ``groups`` give them.
+
+``stream`` maps each scenario, in stream order (T1, T2, ...), to its short name and kind; DVC makes
+one simulate/tracks/preprocess stage per entry (``foreach``). ``groups`` maps each group name to the
+number of tasks it spans from the start of the stream (a prefix length) or to the list of its tasks'
+short names, which must then be a prefix of the stream: the groups are prefixes, so that one
+sequential run yields every group's summaries. :data:`PAPER_STREAM` is the paper's (Table I, Groups
+I-IV), the default of params.yaml.
+"""
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
+from typing import Any
+
+from pipeline.errors import clip
+
+#: Scenario kinds of the INTERACTION dataset's maps.
+KINDS: tuple[str, ...] = ("intersection", "roundabout", "merging")
+#: Every INTERACTION scenario whose lanelet2 map ships in data/maps (NOTICE.md there): the 12 of the dataset's
+#: train/val splits, then the 6 of its generalisation test set only.
+INTERACTION_SCENARIOS: tuple[str, ...] = (
+    "DR_CHN_Merging_ZS0", "DR_CHN_Merging_ZS2", "DR_CHN_Roundabout_LN", "DR_DEU_Merging_MT", "DR_DEU_Roundabout_OF",
+    "DR_USA_Intersection_EP0", "DR_USA_Intersection_EP1", "DR_USA_Intersection_GL", "DR_USA_Intersection_MA",
+    "DR_USA_Roundabout_EP", "DR_USA_Roundabout_FT", "DR_USA_Roundabout_SR",
+    "DR_Intersection_CM", "DR_LaneChange_ET0", "DR_LaneChange_ET1", "DR_Merging_TR0", "DR_Merging_TR1", "DR_Roundabout_RW",
+)
 
 
 @dataclass(frozen=True)
@@ -12,42 +35,131 @@ class Task:
     kind: str
 
 
-TASKS: tuple[Task, ...] = (
-    Task(0, "MA", "DR_USA_Intersection_MA", "intersection"),
-    Task(1, "FT", "DR_USA_Roundabout_FT", "roundabout"),
-    Task(2, "LN", "DR_CHN_Roundabout_LN", "roundabout"),
-    Task(3, "ZS2", "DR_CHN_Merging_ZS2", "merging"),
-    Task(4, "OF", "DR_DEU_Roundabout_OF", "roundabout"),
-    Task(5, "EP0", "DR_USA_Intersection_EP0", "intersection"),
-    Task(6, "GL", "DR_USA_Intersection_GL", "intersection"),
-    Task(7, "ZS0", "DR_CHN_Merging_ZS0", "merging"),
-)
+@dataclass(frozen=True)
+class Stream:
+    """An ordered stream of tasks and its groups (name -> number of leading tasks)."""
 
-#: Groups I-IV are prefixes of the stream: number of tasks in each.
-GROUPS: dict[str, int] = {"I": 5, "II": 6, "III": 7, "IV": 8}
+    tasks: tuple[Task, ...]
+    groups: dict[str, int]
 
-SCENARIOS: tuple[str, ...] = tuple(t.scenario for t in TASKS)
+    @property
+    def scenarios(self) -> tuple[str, ...]:
+        return tuple(t.scenario for t in self.tasks)
+
+    @property
+    def shorts(self) -> tuple[str, ...]:
+        return tuple(t.short for t in self.tasks)
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def by_scenario(self, scenario: str) -> Task:
+        for t in self.tasks:
+            if t.scenario == scenario:
+                return t
+        hint = difflib.get_close_matches(str(scenario), self.scenarios, n=1, cutoff=0.6)
+        raise KeyError(f"scenario {scenario!r} is not in the stream" + (f" (did you mean {hint[0]}?)" if hint else "")
+                       + f"; the stream: {', '.join(self.scenarios)}")
+
+    def by_short(self, short: str) -> Task:
+        for t in self.tasks:
+            if t.short == short:
+                return t
+        raise KeyError(f"task {short!r} is not in the stream; its tasks: {', '.join(self.shorts)}")
+
+    @property
+    def bwt_groups(self) -> dict[str, int]:
+        """The groups of at least two tasks: those with a backward transfer (a single task has none)."""
+        return {name: size for name, size in self.groups.items() if size >= 2}
+
+    @property
+    def last_group(self) -> str:
+        """The group of the most tasks (Table IV's; the paper: IV, the whole stream)."""
+        return max(self.groups, key=self.groups.__getitem__)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"stream": {t.scenario: {"short": t.short, "kind": t.kind} for t in self.tasks},
+                "groups": dict(self.groups)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Stream:
+        return cls.from_params(data, "reports/sweep.json")
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Stream:
+        """params ``stream`` and ``groups``, checked: each scenario once with a unique short name and a known kind;
+        each group a prefix (a length in 1..n, or the short names of the first tasks), the sizes distinct."""
+        from pipeline.params import ParamsError, check_keys, get
+
+        section = get(params, "stream", source)
+        if not isinstance(section, dict) or not section:
+            raise ParamsError(f"{source}: stream is {clip(section)}; expected a mapping of scenario -> "
+                              "{short: <name>, kind: <intersection|roundabout|merging>}, in stream order")
+        tasks = []
+        for i, (scenario, entry) in enumerate(section.items()):
+            where = f"stream.{clip(scenario)}"
+            if not isinstance(scenario, str) or not scenario.replace("_", "").isalnum():
+                raise ParamsError(f"{source}: {where}: expected a scenario name (letters, digits and _), the stem of its "
+                                  "map <data.maps_dir>/<scenario>.osm")
+            check_keys(entry, ("short", "kind"), where, source)
+            short, kind = get(params, f"stream.{scenario}.short", source), get(params, f"stream.{scenario}.kind", source)
+            if not isinstance(short, str) or not short.isalnum():
+                raise ParamsError(f"{source}: {where}.short is {clip(short)}; expected a short name (letters and digits)")
+            if kind not in KINDS:
+                raise ParamsError(f"{source}: {where}.kind is {clip(kind)}; expected one of {', '.join(KINDS)}")
+            tasks.append(Task(i, short, scenario, kind))
+        shorts = [t.short for t in tasks]
+        twice = sorted({s for s in shorts if shorts.count(s) > 1})
+        if twice:
+            raise ParamsError(f"{source}: stream: the short name {twice[0]} is given to two scenarios; each needs its own")
+        raw = get(params, "groups", source)
+        if not isinstance(raw, dict) or not raw:
+            raise ParamsError(f"{source}: groups is {clip(raw)}; expected a mapping of group name -> number of leading "
+                              "tasks (or their short names), e.g. {I: 5, II: 6}")
+        groups: dict[str, int] = {}
+        for name, value in raw.items():
+            where = f"groups.{clip(name)}"
+            if isinstance(value, list):
+                if value != shorts[: len(value)] or not value:
+                    raise ParamsError(f"{source}: {where} is {clip(value)}; a group is a prefix of the stream (one run "
+                                      f"yields every group), e.g. {shorts[: min(len(shorts), 3)]}")
+                size = len(value)
+            elif isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= len(tasks):
+                size = value
+            else:
+                raise ParamsError(f"{source}: {where} is {clip(value)}; expected a number of leading tasks in "
+                                  f"1..{len(tasks)} or their short names")
+            groups[str(name)] = size
+        sizes = list(groups.values())
+        if len(set(sizes)) != len(sizes):
+            raise ParamsError(f"{source}: groups: two groups span the same tasks ({sizes}); expected distinct prefixes")
+        return cls(tuple(tasks), dict(sorted(groups.items(), key=lambda kv: kv[1])))
 
 
-def task_by_scenario(scenario: str) -> Task:
-    for t in TASKS:
-        if t.scenario == scenario:
-            return t
-    raise KeyError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-
-
-def check_scenarios(values: object, source: str = "params.yaml") -> list[str]:
-    """params ``scenarios``: a list of known scenario names (:data:`SCENARIOS`), each once."""
-    from pipeline.errors import clip
+def stream_entry(params: dict[str, Any], scenario: str, source: str = "params.yaml") -> Task:
+    """The task of ``scenario`` from its own entry ``stream.<scenario>`` only (what a per-scenario stage declares);
+    its index is unknown there (-1). An absent scenario is named with the stream's scenarios."""
     from pipeline.params import ParamsError
 
-    if not isinstance(values, list) or not values:
-        raise ParamsError(f"{source}: scenarios is {clip(values)}; expected a list of scenario names")
-    for v in values:
-        if v not in SCENARIOS:
-            raise ParamsError(f"{source}: scenarios: {clip(v)} is not a scenario of the stream; expected one of "
-                              f"{', '.join(SCENARIOS)}")
-    twice = sorted({v for v in values if values.count(v) > 1})
-    if twice:
-        raise ParamsError(f"{source}: scenarios lists {', '.join(twice)} twice")
-    return list(values)
+    section = params.get("stream")
+    if not isinstance(section, dict) or scenario not in section:
+        known = ", ".join(map(str, section)) if isinstance(section, dict) else "none"
+        raise ParamsError(f"{source}: scenario {scenario!r} is not in stream (it has: {known})")
+    task = Stream.from_params({"stream": {scenario: section[scenario]}, "groups": {"all": 1}}, source).tasks[0]
+    return Task(-1, task.short, task.scenario, task.kind)
+
+
+#: The paper's stream T1..T8 (Table I order) and its Groups I-IV: params.yaml's default.
+PAPER_STREAM = Stream(
+    (
+        Task(0, "MA", "DR_USA_Intersection_MA", "intersection"),
+        Task(1, "FT", "DR_USA_Roundabout_FT", "roundabout"),
+        Task(2, "LN", "DR_CHN_Roundabout_LN", "roundabout"),
+        Task(3, "ZS2", "DR_CHN_Merging_ZS2", "merging"),
+        Task(4, "OF", "DR_DEU_Roundabout_OF", "roundabout"),
+        Task(5, "EP0", "DR_USA_Intersection_EP0", "intersection"),
+        Task(6, "GL", "DR_USA_Intersection_GL", "intersection"),
+        Task(7, "ZS0", "DR_CHN_Merging_ZS0", "merging"),
+    ),
+    {"I": 5, "II": 6, "III": 7, "IV": 8},
+)

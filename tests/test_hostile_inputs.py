@@ -31,11 +31,11 @@ from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path, write_json
 from pipeline.params import ParamsError, check_keys, load_params
 from pipeline.sim.output import MARKER, claim_out_dir
-from pipeline.sim.simulate import SimConfig
+from pipeline.sim.config import SimConfig
 from pipeline.stages import preprocess as preprocess_stage
 from pipeline.stages import simulate as simulate_stage
 from pipeline.stages import train as train_stage
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 from pipeline.train.learners import methods
 from pipeline.train.model import HeatmapPredictor, ModelConfig
 from pipeline.train.run import (
@@ -115,7 +115,7 @@ def stream_files(samples: Path, n_tasks: int = 2, shift: float = 0.0) -> None:
         for split in ("train", "val"):
             df = pl.concat([track(c, str(t), x0=3.0 * t + shift, y0=float(c + i), speed=4.0 + t)
                             for c in range(1, 5) for t in (1, 2)])
-            samples_file(samples, TASKS[i].scenario, split, df)
+            samples_file(samples, PAPER_STREAM.tasks[i].scenario, split, df)
 
 
 def fake_split(n: int, seed: int) -> Batch:
@@ -132,7 +132,7 @@ def fake_split(n: int, seed: int) -> Batch:
 
 
 def fake_stream(n_tasks: int = 1, n_train: int = 8, n_test: int = 4) -> list[TaskData]:
-    return [TaskData(TASKS[i], with_sample_ids(fake_split(n_train, i), i),
+    return [TaskData(PAPER_STREAM.tasks[i], with_sample_ids(fake_split(n_train, i), i),
                      with_sample_ids(fake_split(n_test, 50 + i), i, TEST_OFFSET)) for i in range(n_tasks)]
 
 
@@ -276,20 +276,20 @@ def test_json_is_written_without_nan_or_infinity(tmp_path: Path) -> None:
 def test_resume_after_a_sample_file_changed_names_the_file(tmp_path: Path) -> None:
     samples, out = tmp_path / "samples", tmp_path / "run"
     stream_files(samples)
-    run_of(out, load_stream(samples, 1)).execute()
+    run_of(out, load_stream(samples, PAPER_STREAM, 1)).execute()
     stream_files(samples, shift=0.5)  # another data set under the same names
     with pytest.raises(StaleCheckpointError, match=r"sample file .*train/DR_USA_Intersection_MA.parquet changed since "
                                                    r"the checkpoint was written \(different .*digest\); resuming would mix "
                                                    r"data sets: remove the run directory"):
-        run_of(out, load_stream(samples, 2)).execute()
+        run_of(out, load_stream(samples, PAPER_STREAM, 2)).execute()
 
 
 def test_resume_with_unchanged_files_extends_the_run(tmp_path: Path) -> None:
     samples, out = tmp_path / "samples", tmp_path / "run"
     stream_files(samples)
-    run_of(out, load_stream(samples, 1)).execute()
-    os.utime(samples / "train" / f"{TASKS[0].scenario}.parquet")  # a touch (checkout, copy) is no change
-    assert run_of(out, load_stream(samples, 2)).execute()["rows_done"] == [0, 1]
+    run_of(out, load_stream(samples, PAPER_STREAM, 1)).execute()
+    os.utime(samples / "train" / f"{PAPER_STREAM.tasks[0].scenario}.parquet")  # a touch (checkout, copy) is no change
+    assert run_of(out, load_stream(samples, PAPER_STREAM, 2)).execute()["rows_done"] == [0, 1]
 
 
 def test_fingerprint_has_params_hash_size_and_digest(tmp_path: Path) -> None:
@@ -520,8 +520,8 @@ def test_arrival_rate_per_task_is_checked() -> None:
         SimConfig.from_params({"arrival_rate": rates}, task="GL")
     with pytest.raises(ParamsError, match=r"simulate.arrival_rate.MA is 0; expected a number > 0"):
         SimConfig.from_params({"arrival_rate": {**rates, "MA": 0}}, task="MA")
-    with pytest.raises(ParamsError, match=r"unknown key simulate.arrival_rate.XX"):
-        SimConfig.from_params({"arrival_rate": {**rates, "XX": 0.1}}, task="MA")
+    # a rate of a task outside the stream is kept but not read (a shortened or reordered stream keeps its params)
+    assert SimConfig.from_params({"arrival_rate": {**rates, "XX": 0.1}}, task="MA").arrival_rate == 0.05
 
 
 def test_simulate_seed_must_be_an_integer(tmp_path: Path) -> None:
@@ -541,10 +541,10 @@ def test_two_raster_resolutions_in_one_run(tmp_path: Path) -> None:
     stream_files(samples, 2)
     df = pl.concat([track(1, "1"), track(2, "1")])
     for split in ("train", "val"):
-        samples_file(samples, TASKS[1].scenario, split, df, pre={**PRE, "raster_resolution": 1.0})
+        samples_file(samples, PAPER_STREAM.tasks[1].scenario, split, df, pre={**PRE, "raster_resolution": 1.0})
     with pytest.raises(SampleFileError, match=r"train/DR_USA_Roundabout_FT.parquet: shapes .* differ from "
                                               r".*train/DR_USA_Intersection_MA.parquet's"):
-        load_stream(samples, 2)
+        load_stream(samples, PAPER_STREAM, 2)
 
 
 def test_osm_cut_after_a_few_relations_shows_the_real_first_error(tmp_path: Path) -> None:

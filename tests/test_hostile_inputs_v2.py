@@ -131,7 +131,8 @@ def test_simulated_tracks_pass_the_motion_checks(tmp_path: Path) -> None:
 
     from pipeline.data.interaction import write_tracks
     from pipeline.data.maps import load_scenario_map
-    from pipeline.sim.simulate import SimConfig, simulate_scenario
+    from pipeline.sim.config import SimConfig
+    from pipeline.sim.simulate import simulate_scenario
 
     lmap = load_scenario_map(ROOT / "data" / "maps", LN)
     splits = simulate_scenario(lmap, LN, 40, 5, seed=0, cfg=replace(SimConfig(), warmup_s=20.0))
@@ -363,16 +364,34 @@ def test_a_model_deeper_than_the_raster_and_a_negative_buffer_are_named(tmp_path
 
 
 @pytest.mark.parametrize(("value", "expected"), [
-    (["DR_USA_Intersection_MA", "DR_USA_Intersection_MA"], "scenarios lists DR_USA_Intersection_MA twice"),
-    (["../DR_USA_Intersection_MA"], "scenarios: '../DR_USA_Intersection_MA' is not a scenario of the stream"),
+    ({"../DR_USA_Intersection_MA": {"short": "MA", "kind": "intersection"}},
+     "stream.'../DR_USA_Intersection_MA': expected a scenario name (letters, digits and _)"),
+    ({"DR_USA_Intersection_MA": {"short": "MA", "kind": "intersection"},
+      "DR_USA_Roundabout_FT": {"short": "MA", "kind": "roundabout"}},
+     "stream: the short name MA is given to two scenarios"),
+    ({"DR_USA_Intersection_MA": {"short": "MA", "kind": "crossing"}}, "stream.'DR_USA_Intersection_MA'.kind is "
+     "'crossing'; expected one of intersection, roundabout, merging"),
 ])
-def test_scenarios_twice_or_as_a_path_are_refused(tmp_path: Path, value, expected: str) -> None:
+def test_a_stream_entry_as_a_path_a_short_name_twice_or_an_unknown_kind_is_refused(tmp_path: Path, value,
+                                                                                  expected: str) -> None:
     from pipeline.stages import tracks as tracks_stage
 
-    params = _params_with(tmp_path, "scenarios", value)
+    params = _params_with(tmp_path, "stream", value)
     result, text = invoke(tracks_stage.main, ["--params", str(params), "--out-dir", str(tmp_path / "tracks")])
-    assert result.exit_code == 1 and f"{params}: {expected}" in text
+    assert result.exit_code == 1 and f"{params}: {expected}" in text, text
     assert not (tmp_path / "tracks").exists()
+
+
+def test_a_scenario_twice_in_the_stream_is_refused(tmp_path: Path) -> None:
+    from pipeline.params import ParamsError, load_params
+
+    text = (ROOT / "params.yaml").read_text()
+    line = "  DR_USA_Intersection_MA: {short: MA, kind: intersection}\n"
+    path = tmp_path / "twice.yaml"
+    path.write_text(text.replace(line, line + line.replace("MA}", "MA2}").replace("short: MA", "short: MA2"), 1))
+    with pytest.raises(ParamsError, match=r"twice.yaml: not valid YAML: line \d+, column 3: duplicate key "
+                                          r"'DR_USA_Intersection_MA'"):
+        load_params(path)
 
 
 def test_a_profile_is_a_name_not_a_path(tmp_path: Path) -> None:

@@ -8,12 +8,12 @@ import pytest
 
 from pipeline.data.frames import heading_to_local, local_to_world, world_to_local
 from pipeline.data.maps import MapError, load_map, load_scenario_map
-from pipeline.tasks import SCENARIOS
+from pipeline.tasks import PAPER_STREAM
 
 MAPS = Path(__file__).resolve().parents[1] / "data" / "maps"
 
 
-@pytest.mark.parametrize("scenario", SCENARIOS)
+@pytest.mark.parametrize("scenario", PAPER_STREAM.scenarios)
 def test_task_maps_load(scenario: str) -> None:
     assert len(load_scenario_map(MAPS, scenario).laneletLayer) > 0
 

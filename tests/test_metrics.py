@@ -9,6 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.tasks import PAPER_STREAM
 from pipeline.train.metrics import (
     avg,
     box_half_length,
@@ -101,10 +102,10 @@ def test_group_summary_units() -> None:
     assert out["B"]["mr_avg"] == pytest.approx(20.0)
     with_2m = group_summary({"R_FDE": R_fde, "R_MR": R_mr, "R_MR2m": R_mr / 2}, groups={"A": 2})
     assert with_2m["A"]["mr_2m_avg"] == pytest.approx(8.75) and with_2m["A"]["mr_2m_bwt"] == pytest.approx(5.0)
-    full = group_summary({"R_FDE": empty_result_matrix(), "R_MR": empty_result_matrix()})
+    full = group_summary({"R_FDE": empty_result_matrix(8), "R_MR": empty_result_matrix(8)}, PAPER_STREAM.groups)
     assert list(full) == ["I", "II", "III", "IV"]
     with pytest.raises(ValueError):
-        group_summary({"R_FDE": R_fde, "R_MR": R_mr})  # group I needs 5 tasks
+        group_summary({"R_FDE": R_fde, "R_MR": R_mr}, PAPER_STREAM.groups)  # group I needs 5 tasks
 
 
 @settings(max_examples=30, deadline=None)

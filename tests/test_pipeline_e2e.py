@@ -17,6 +17,8 @@ from pipeline.data.loader import load_samples
 from pipeline.params import params_hash
 from pipeline.data.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
 
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ["DR_USA_Intersection_MA", "DR_CHN_Merging_ZS2"]
 TRAIN_SAMPLES, VAL_CASES = 24, 5
@@ -44,7 +46,8 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for scenario in SCENARIOS:
         shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
-    params["scenarios"] = SCENARIOS
+    params["stream"] = {s: params["stream"][s] for s in SCENARIOS}
+    params["groups"] = {"I": 1, "II": 2}
     params["simulate"]["profile"] = "tiny"
     params["simulate"]["profiles"]["tiny"] = {
         "train_samples": {"MA": TRAIN_SAMPLES, "ZS2": TRAIN_SAMPLES},

@@ -22,14 +22,14 @@ from pipeline.report.cli import app
 from pipeline.report.results import MissingRunError, RunKey, Sweep, load_results
 from pipeline.report.tables import beyond_noise, buffer_table, group_table, summarise, to_csv, to_latex, to_markdown
 from pipeline.report.aggregate import metrics_json, write_plots
-from pipeline.tasks import GROUPS, TASKS
+from pipeline.tasks import PAPER_STREAM
 from pipeline.metric import declared
 from pipeline.train.metrics import FDE, MISS_RATE, group_summary
 from pipeline.train.reference import constant_turn_rate_and_acceleration, constant_velocity, evaluate_reference
 
 ROOT = Path(__file__).resolve().parents[1]
-N = len(TASKS)
-SHORTS = [t.short for t in TASKS]
+N = len(PAPER_STREAM.tasks)
+SHORTS = [t.short for t in PAPER_STREAM.tasks]
 
 
 def sweep(tmp_path: Path, seeds: tuple[int, ...] = (0, 1, 2)) -> Sweep:
@@ -50,7 +50,7 @@ def matrix(diag: float, forget: float) -> np.ndarray:
 def write_run(sw: Sweep, key: RunKey, R_fde: np.ndarray, R_mr: np.ndarray, rows: list[int] | None = None) -> None:
     rows = list(range(N)) if rows is None else rows
     out = sw.run_dir(key)
-    done = {g: n for g, n in GROUPS.items() if n - 1 in rows}
+    done = {g: n for g, n in PAPER_STREAM.groups.items() if n - 1 in rows}
     groups = group_summary({"R_FDE": R_fde, "R_MR": R_mr, "R_MR2m": R_mr}, done) if done else {}
     if key.method == "joint":
         for g in groups.values():
@@ -183,7 +183,7 @@ def test_missing_and_incomplete_runs_are_named(tmp_path: Path, monkeypatch: pyte
     params["train"]["runs_dir"] = "runs"
     params["sweep"] |= {"seeds": list(sw.seeds), "main_buffer": sw.main_buffer, "methods": list(sw.methods),
                         "buffer_sizes": list(sw.buffer_sizes), "extra_methods": list(sw.extra_methods)}
-    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     subprocess.run(["dvc", "init", "--no-scm", "-q"], cwd=tmp_path, check=True)
     monkeypatch.chdir(tmp_path)
     (sw.run_dir(RunKey("h2c", 20, 1)) / "metrics.json").unlink()

@@ -18,7 +18,8 @@ from pipeline.report.cli import _paper_tables, app
 from pipeline.report.results import load_results
 from pipeline.report.stats import paired, t_interval
 from pipeline.report.tables import data_table, to_markdown
-from pipeline.tasks import GROUPS, TASKS
+from pipeline.tasks import PAPER_STREAM
+from pipeline.train.metrics import FDE, MISS_RATE
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = json.loads((ROOT / "data" / "paper_results.json").read_text())
@@ -44,7 +45,7 @@ def captured(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
 def test_figure_numbers_and_titles_match_the_papers(tmp_path: Path, captured: list[tuple[str, str]]) -> None:
     assert set(PAPER_FIGURES) == {tracks.FIG_NUMBER, *figures.FIGURES.values()}
     assert {n: name for name, n in figures.FIGURES.items()} == OURS
-    assert tracks.figure_title("DR_USA_Intersection_MA") == "Fig. 5 (T1 MA): DR_USA_Intersection_MA"
+    assert tracks.figure_title("DR_USA_Intersection_MA", PAPER_STREAM) == "Fig. 5 (T1 MA): DR_USA_Intersection_MA"
     sw = sweep(tmp_path)
     write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
     results = load_results(sw)
@@ -57,7 +58,7 @@ def test_figure_numbers_and_titles_match_the_papers(tmp_path: Path, captured: li
     case = {"label": "case 1 of T1 MA", "task": 0, "lanes": lanes, "agents": agents, "valid": valid,
             "future": np.zeros((30, 2)), "panels": [[panel, panel]]}
     figures.case_study([case], ["h2c"], [1, 2], figures.figure_title("case_study", "test cases"),
-                       tmp_path / figures.figure_file("case_study"))
+                       tmp_path / figures.figure_file("case_study"), {"h2c": "H2C"}, PAPER_STREAM.shorts)
     assert len(captured) == 4
     for name, title in captured:
         number = int(name[3])
@@ -67,16 +68,16 @@ def test_figure_numbers_and_titles_match_the_papers(tmp_path: Path, captured: li
 
 
 def test_table_one_lists_the_data_beside_the_papers_and_the_groups() -> None:
-    data = {t.short: {"train_samples": 600 + i, "test_cases": 100} for i, t in enumerate(TASKS)}
-    table = data_table(data, PAPER)
+    data = {t.short: {"train_samples": 600 + i, "test_cases": 100} for i, t in enumerate(PAPER_STREAM.tasks)}
+    table = data_table(data, PAPER_STREAM, PAPER)
     rows, total = table.sections
-    assert [r.method for r in rows] == [t.short for t in TASKS]
+    assert [r.method for r in rows] == [t.short for t in PAPER_STREAM.tasks]
     assert [c.mean for c in rows[0].cells] == [600, 100, 33456, 1178]
     assert [c.mean for c in total[0].cells] == [sum(600 + i for i in range(8)), 800, 252704, 10169]
     md = to_markdown(table)
     assert "33,456" in md and "252,704" in md
     assert "Group I: T1–T5 (MA, FT, LN, ZS2, OF)" in md and "Group IV: T1–T8" in md
-    assert data_table(data).columns == ["train samples", "test cases"]
+    assert data_table(data, PAPER_STREAM).columns == ["train samples", "test cases"]
 
 
 def test_paper_headline_recomputed_from_its_tables_matches_its_text() -> None:
@@ -96,14 +97,14 @@ def test_headline_on_hand_made_runs_is_mean_and_sum_over_groups(tmp_path: Path) 
         return float(sel["value"].mean())
 
     h = headline(values, sw, 0.95)
-    diff = {m: [mean_of("vanilla", 0, g, m) - mean_of("h2c", 10, g, m) for g in GROUPS] for m in ("mr_bwt", "fde_bwt")}
+    diff = {m: [mean_of("vanilla", 0, g, m) - mean_of("h2c", 10, g, m) for g in PAPER_STREAM.groups] for m in ("mr_bwt", "fde_bwt")}
     assert h.mr_points.mean == pytest.approx(np.mean(diff["mr_bwt"]))
     assert h.fde_m.mean == pytest.approx(np.sum(diff["fde_bwt"]))
     assert h.fde_m.n == 3 and h.fde_m.beyond_noise
 
 
 def test_the_papers_best_cells_are_bold_among_its_continual_learners() -> None:
-    tables = _paper_tables(PAPER, list(GROUPS), ["fde", "mr"])
+    tables = _paper_tables(PAPER, list(PAPER_STREAM.groups), [FDE, MISS_RATE])
     assert [t.key for t in tables] == ["II", "III", "IV"]
     for table in tables:
         rows = table.sections[0]

@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.routes import DS, build_network, speed_cap
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 
 MAPS = "data/maps"
 #: (entries, exits, routes) per map, as listed in DESIGN section 3.
@@ -16,7 +16,7 @@ COUNTS = {"MA": (8, 7, 35), "FT": (7, 6, 42), "LN": (6, 7, 42), "ZS2": (7, 7, 23
 
 @pytest.mark.parametrize("short", sorted(COUNTS))
 def test_route_counts(short: str) -> None:
-    task = next(t for t in TASKS if t.short == short)
+    task = next(t for t in PAPER_STREAM.tasks if t.short == short)
     lmap = load_scenario_map(MAPS, task.scenario)
     net = build_network(lmap, "whole-map")  # no direction split
     assert (len(net.entries), len(net.exits), len(net.routes)) == COUNTS[short]
@@ -51,7 +51,7 @@ def test_speed_limits_and_stop_lines() -> None:
     assert all(len(r.stop_s) == 0 for r in ft.routes) and ft.yields
 
 
-@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.short)
+@pytest.mark.parametrize("task", PAPER_STREAM.tasks, ids=lambda t: t.short)
 def test_lane_changes_never_cross_a_solid_line(task) -> None:
     """Every lane change a route makes joins lanelets that lanelet2 lists as left/right neighbours
     with a lane change allowed (``RoutingGraph.left/right``), and their shared boundary is not a

@@ -33,7 +33,7 @@ from pipeline.train.run import (
 )
 from pipeline.data.samples import META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, Shapes, arrow_schema
 from pipeline.stages import train as train_stage
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 
 CFG = TrainConfig(lr=1e-3, batch_size=4, epochs_per_task=1, device="cpu", eval_batch_size=8, threads=1)
 MODEL = ModelConfig(channels=4, depth=1, agent_hidden=8, groups=2)
@@ -57,7 +57,7 @@ def fake_split(n: int, seed: int) -> Batch:
 
 def fake_stream(n_tasks: int = 2, n_train: int = 12, n_test: int = 5) -> list[TaskData]:
     return [
-        TaskData(TASKS[i], with_sample_ids(fake_split(n_train, 10 + i), i), with_sample_ids(fake_split(n_test, 50 + i), i, TEST_OFFSET))
+        TaskData(PAPER_STREAM.tasks[i], with_sample_ids(fake_split(n_train, 10 + i), i), with_sample_ids(fake_split(n_test, 50 + i), i, TEST_OFFSET))
         for i in range(n_tasks)
     ]
 
@@ -227,9 +227,11 @@ def test_joint_trains_per_group_and_fills_only_the_last_row(tmp_path: Path) -> N
     summary = make_run(tmp_path, "joint", buffer_size=0).execute()
     assert summary["rows_done"] == [1]
     assert summary["R_FDE"][0] == [None, None] and None not in summary["R_FDE"][1]
-    assert [u.row for u in _units("joint", 0, 8)] == [4, 5, 6, 7]
-    assert [u.train_tasks for u in _units("joint", 0, 6)] == [tuple(range(5)), tuple(range(6))]
-    assert all(u.fresh for u in _units("joint", 0, 8)) and not any(u.fresh for u in _units("der", 0, 8))
+    groups = PAPER_STREAM.groups
+    assert [u.row for u in _units("joint", 0, fake_stream(8), groups)] == [4, 5, 6, 7]
+    assert [u.train_tasks for u in _units("joint", 0, fake_stream(6), groups)] == [tuple(range(5)), tuple(range(6))]
+    assert all(u.fresh for u in _units("joint", 0, fake_stream(8), groups))
+    assert not any(u.fresh for u in _units("der", 0, fake_stream(8), groups))
 
 
 def test_unknown_method_and_empty_buffer_are_clear_errors() -> None:
@@ -243,7 +245,7 @@ def test_unknown_method_and_empty_buffer_are_clear_errors() -> None:
 
 def test_missing_sample_file_names_path_and_fix(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"train/DR_USA_Intersection_MA.parquet: sample file not found; run `dvc repro preprocess`"):
-        load_stream(tmp_path, 2)
+        load_stream(tmp_path, PAPER_STREAM, 2)
 
 
 def test_stage_reports_errors_in_one_line(tmp_path: Path) -> None:
@@ -301,16 +303,17 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypa
     monkeypatch.chdir(tmp_path)  # the project: train.runs_dir lies inside it
     samples = tmp_path / "samples"
     for i in range(2):
-        write_parquet(samples / "train" / f"{TASKS[i].scenario}.parquet", fake_split(8, i), TASKS[i].scenario, "train")
-        write_parquet(samples / "val" / f"{TASKS[i].scenario}.parquet", fake_split(3, 9 + i), TASKS[i].scenario, "val")
+        write_parquet(samples / "train" / f"{PAPER_STREAM.tasks[i].scenario}.parquet", fake_split(8, i), PAPER_STREAM.tasks[i].scenario, "train")
+        write_parquet(samples / "val" / f"{PAPER_STREAM.tasks[i].scenario}.parquet", fake_split(3, 9 + i), PAPER_STREAM.tasks[i].scenario, "val")
     params = {
         "data": {"samples_dir": str(samples)},
         "model": dataclasses.asdict(MODEL),
         "train": {"runs_dir": str(tmp_path / "runs"), **dataclasses.asdict(CFG)},
         "methods": {"der": tiny_settings("der")},
+        **PAPER_STREAM.to_json(),
     }
     del params["train"]["settings"]
-    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))  # the stream is ordered
     app = typer.Typer()
     app.command()(train_stage.main)
     args = ["--params", str(tmp_path / "params.yaml"), "--method", "der", "--seed", "0", "--buffer-size", "4"]

@@ -106,7 +106,13 @@ def test_the_sweep_gives_a_stage_the_stage_env_not_the_dask_worker_env(tmp_path:
 @pytest.fixture(scope="module")
 def tiny_params_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("runenv")
+    full = yaml.safe_load((ROOT / "params.yaml").read_text())
     params = tiny_params(yaml.safe_load((ROOT / "params.yaml").read_text()))
+    params["stream"] = {s: full["stream"][s] for s in SCENARIOS}  # ZS0 is not in the tiny stream
+    params["groups"], params["train"]["snapshots"] = {"I": 1, "II": 2}, [1]
+    shorts = [full["stream"][s]["short"] for s in SCENARIOS]
+    params["simulate"]["profiles"]["tiny"] = {"train_samples": dict.fromkeys(shorts, 24),
+                                              "val_cases": dict.fromkeys(shorts, 5)}
     params["data"] |= {"raw_root": str(base / "raw"), "samples_dir": str(base / "samples"),
                        "maps_dir": str(ROOT / "data" / "maps")}
     params["simulate"]["out_dir"] = str(base / "raw")
@@ -134,6 +140,7 @@ def _data_digests(params_file: Path, env: dict[str, str], pinned_stage: bool) ->
     return {str(f.relative_to(f.parents[1])): _md5(f) for f in files}
 
 
+@pytest.mark.slow
 @pinnable
 def test_data_do_not_depend_on_numpy_dispatch_nor_on_the_callers_blas_kernel(tiny_params_file: Path) -> None:
     base = runenv.stage_env(_env())
@@ -148,6 +155,7 @@ def test_data_do_not_depend_on_numpy_dispatch_nor_on_the_callers_blas_kernel(tin
     assert staged == default
 
 
+@pytest.mark.slow
 @pinnable
 def test_training_numbers_do_not_depend_on_the_callers_aten_capability(tiny_params_file: Path) -> None:
     p = yaml.safe_load(tiny_params_file.read_text())

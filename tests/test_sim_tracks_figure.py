@@ -8,7 +8,8 @@ import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.report.tracks import tracks_figure
-from pipeline.sim.simulate import SimConfig, simulate_scenario
+from pipeline.sim.config import SimConfig
+from pipeline.sim.simulate import simulate_scenario
 
 MAPS = "data/maps"
 

@@ -16,15 +16,17 @@ from pipeline.data.interaction import COLUMNS, N_FRAMES, write_tracks
 from pipeline.params import load_params
 from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
 from pipeline.sim.routes import build_network
-from pipeline.sim.simulate import DT, MAX_TARGETS_PER_CASE, SimConfig, TrafficSim, simulate_scenario, split_rng
-from pipeline.tasks import SCENARIOS as ALL_SCENARIOS, task_by_scenario
+from pipeline.sim.config import DT, MAX_TARGETS_PER_CASE, SimConfig, split_rng
+from pipeline.sim.simulate import simulate_scenario
+from pipeline.sim.traffic import TrafficSim
+from pipeline.tasks import PAPER_STREAM
 
 MAPS = "data/maps"
 PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 CFG = replace(SimConfig(), warmup_s=20.0)
 N_TRAIN, N_VAL = 40, 4
 SCENARIOS = ["DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"]
-SCENARIOS_ALL = list(ALL_SCENARIOS)
+SCENARIOS_ALL = list(PAPER_STREAM.scenarios)
 
 
 @pytest.fixture(scope="module", params=SCENARIOS)
@@ -85,7 +87,7 @@ def default_train(request: pytest.FixtureRequest) -> tuple[str, pl.DataFrame]:
     (params.yaml's counts, seed and knobs, per-task demand included)."""
     sc = request.param
     section = load_params(PARAMS)["simulate"]
-    short = task_by_scenario(sc).short
+    short = PAPER_STREAM.by_scenario(sc).short
     cfg = SimConfig.from_params(section, str(PARAMS), short)
     n = section["profiles"]["default"]["train_samples"][short]
     lmap = load_scenario_map(MAPS, sc)
@@ -124,7 +126,7 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> Non
     """No car stands inside one of its route's conflict clusters for more than 3 s unless it is
     queued (its leader's bumper within 8 m): a granted car clears the cluster."""
     section = load_params(PARAMS)["simulate"]
-    cfg = SimConfig.from_params(section, str(PARAMS), task_by_scenario(scenario).short)
+    cfg = SimConfig.from_params(section, str(PARAMS), PAPER_STREAM.by_scenario(scenario).short)
     net = build_network(load_scenario_map(MAPS, scenario), scenario)
     sim = TrafficSim(net, cfg, split_rng(5, scenario, "train"), n_worlds=4)
     t = sim.tab

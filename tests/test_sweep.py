@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from tiny_pipeline import make_tiny_repo
+
+from pipeline.tasks import PAPER_STREAM
 
 pytest.importorskip("distributed")
 
@@ -53,23 +54,20 @@ def _metrics(repo: Path, run: str) -> dict:
     return json.loads((repo / "runs" / run / "metrics.json").read_text())
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fresh repository on tiny params (as tests/test_experiment_e2e.py), nothing run yet."""
-    repo = make_tiny_repo(tmp_path_factory.mktemp("sweep") / "template")
-    _run(["git", "add", "-A"], repo)
-    _run(["git", "commit", "-qm", "template"], repo)
-    return repo
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny_repo")]
 
 
 @pytest.fixture(scope="module")
-def sequential(template: Path) -> Path:
+def template(tiny_template: Path) -> Path:
+    """The session's tiny repository, nothing run yet (conftest.py; shared with tests/test_experiment_e2e.py)."""
+    return tiny_template
+
+
+@pytest.fixture(scope="module")
+def sequential(tiny_sequential: Path) -> Path:
     """The same repository after a plain, sequential `dvc repro`: the reference numbers."""
-    repo = template.parent / "sequential"
-    shutil.copytree(template, repo, symlinks=True)
-    first = _run(["dvc", "repro"], repo)
-    assert set(RUNS) <= _stages_run(first.stdout)
-    return repo
+    assert set(RUNS) <= _stages_run((tiny_sequential / "first_repro.log").read_text())
+    return tiny_sequential
 
 
 class Cluster:
@@ -159,7 +157,7 @@ def test_a_worker_killed_mid_run_loses_nothing(sequential: Path, cluster: Cluste
         assert info is not None, "the run never wrote its first checkpoint"
         os.kill(info["pid"], signal.SIGSTOP)  # hold the run where it is (after T1), then lose its worker
         rows = json.loads((run_dir / "metrics.json").read_text())["rows_done"]
-        assert len(rows) < 8, rows
+        assert len(rows) < 4, rows
         victim = next(w for w in cluster.workers if w.pid == info["worker_pid"])
         os.kill(victim.pid, signal.SIGKILL)
         victim.wait(timeout=10)
@@ -270,7 +268,8 @@ def test_the_live_view_counts_runs_tasks_and_an_eta(tmp_path: Path) -> None:
     # seed 0: an earlier result (timing.json: 8 units of 10 s); seed 1: running, after T3, this sweep's sweep.pid
     (tmp_path / specs[0].run_dir / "timing.json").write_text(json.dumps(
         {"wall_time_s": [{"unit": f"T{k}", "train_s": 8.0, "eval_s": 2.0} for k in range(1, 9)]}))
-    (tmp_path / specs[1].run_dir / "metrics.json").write_text(json.dumps({"rows_done": [0, 1, 2]}))
+    (tmp_path / specs[1].run_dir / "metrics.json").write_text(json.dumps({"rows_done": [0, 1, 2],
+                                                                         "tasks": list(PAPER_STREAM.shorts)}))
     (tmp_path / specs[1].run_dir / "sweep.pid").write_text(json.dumps(
         {"sweep": "abc", "started": time.time() - 30, "device": "cpu", "pid": 1}))
     (tmp_path / specs[3].run_dir / "sweep.log").write_text("=== start\n$ cmd\nTraceback\nerror: boom\n=== exit 1 after 1.0 s\n")

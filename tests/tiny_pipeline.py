@@ -9,7 +9,7 @@ from typing import Any
 
 import yaml
 
-from pipeline.tasks import TASKS
+from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Small values of every setting a built-in learner declares (the unit tests' runs and learners).
@@ -25,15 +25,21 @@ def tiny_settings(method: str, **overrides: float | int) -> dict[str, float | in
     return {s.name: values[s.name] for s in get_method(method).settings}
 
 
+#: The tiny stream: the paper's first four tasks, Groups I-IV of 1..4 tasks (a stream other than the paper's).
+TINY_STREAM = 4
+
+
 def tiny_params(params: dict[str, Any]) -> dict[str, Any]:
-    """``params`` scaled down in place (24 training samples and 5 val cases per task, a 4-channel
-    model, two seeds of DER at buffers 8 and 16 plus ER, Vanilla and Joint) and returned."""
-    shorts = [t.short for t in TASKS]
+    """``params`` scaled down in place (the first 4 tasks, 24 training samples and 5 val cases per task, a
+    4-channel model, two seeds of DER at buffers 8 and 16 plus ER, Vanilla and Joint) and returned."""
+    shorts = [t.short for t in PAPER_STREAM.tasks[:TINY_STREAM]]
+    params["stream"] = dict(list(params["stream"].items())[:TINY_STREAM])
+    params["groups"] = {"I": 1, "II": 2, "III": 3, "IV": 4}
     params["simulate"]["profile"] = "tiny"
     params["simulate"]["profiles"] = {"tiny": {"train_samples": dict.fromkeys(shorts, 24),
                                                "val_cases": dict.fromkeys(shorts, 5)}}
     params["model"] = {"channels": 4, "depth": 1, "agent_hidden": 8, "groups": 2}
-    params["train"]["snapshots"] = [1, 2, 8]  # Joint trains rows 5-8 only: it keeps T8
+    params["train"]["snapshots"] = [1, 2, 4]
     params["sweep"] = {"seeds": [0, 1], "main_buffer": 8, "methods": ["der"], "buffer_sizes": [8, 16],
                        "extra_methods": ["er"], "memory_free": ["vanilla", "joint"]}
     params["report"]["case_study"] |= {"methods": ["vanilla", "der"], "min_travel": 0.0, "after": [1, 2]}
@@ -56,7 +62,7 @@ def make_tiny_repo(repo: Path) -> Path:
         shutil.copy(ROOT / name, repo / name)
     (repo / "data" / "maps").mkdir(parents=True)
     shutil.copy(ROOT / "data" / "paper_results.json", repo / "data")
-    for scenario in yaml.safe_load((ROOT / "params.yaml").read_text())["scenarios"]:
+    for scenario in yaml.safe_load((ROOT / "params.yaml").read_text())["stream"]:
         shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
     write_tiny_params(repo)
     for split in ("train", "val"):

@@ -55,7 +55,7 @@ from pipeline.data.samples import (
     Shapes,
     arrow_schema,
 )
-from pipeline.tasks import SCENARIOS
+from pipeline.tasks import INTERACTION_SCENARIOS
 
 BATCH_KEYS: tuple[str, ...] = (
     "raster", "agents", "agents_valid", "target", "future", "speed_final", "heading_final", "sample_id",
@@ -122,7 +122,7 @@ def fingerprint(path: str | Path, pf: pq.ParquetFile | None = None) -> dict[str,
 def expected_labels(path: Path) -> tuple[str | None, str | None]:
     """(scenario, split) that the layout ``<samples_dir>/<split>/<SCENARIO>.parquet`` implies, None where
     the path does not follow it."""
-    scenario = path.stem if path.stem in SCENARIOS else None
+    scenario = path.stem if path.stem in INTERACTION_SCENARIOS else None
     split = path.parent.name if path.parent.name in SPLITS else None
     return scenario, split
 

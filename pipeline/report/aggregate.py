@@ -32,13 +32,12 @@ from pipeline.report.results import BOUNDS, MEMORY_FILE, Results, RunKey, Sweep,
 from pipeline.report.claims import claims
 from pipeline.report.tables import Cell, buffer_table, data_table, group_table, summarise, to_markdown
 from pipeline.report.tracks import figure_title as tracks_title
-from pipeline.tasks import GROUPS, TASKS, Task
+from pipeline.tasks import Stream, Task
 from pipeline.train.metrics import fde
 from pipeline.train.model import HeatmapPredictor, ModelConfig, decode_endpoints
 from pipeline.train.run import SNAPSHOT_DIR
 
 REPORTS = Path("reports")
-SHORTS = [t.short for t in TASKS]
 
 
 def _cell_json(cell: Cell) -> dict[str, Any]:
@@ -56,9 +55,10 @@ def _cells(sel: pl.DataFrame, metrics: tuple[str, ...]) -> dict[str, Any]:
 
 def metrics_json(results: Results) -> dict[str, Any]:
     sweep, v = results.sweep, results.values
+    last = sweep.stream.last_group  # Table IV: the whole stream (the paper: Group IV)
     out: dict[str, Any] = {"groups": {}, "buffer_sizes": {}}
     rows = [*sweep.table_methods, *sweep.extra_rows, *sorted(results.reference)]
-    for group in GROUPS:
+    for group in sweep.stream.groups:
         out["groups"][group] = {}
         for method in rows:
             buffer = sweep.buffer_of(method) if method in (*sweep.table_methods, *sweep.extra_rows) else 0
@@ -67,7 +67,7 @@ def metrics_json(results: Results) -> dict[str, Any]:
     for method in sweep.methods:
         out["buffer_sizes"][method] = {}
         for b in sweep.buffer_sizes:
-            sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == b) & (pl.col("group") == "IV"))
+            sel = v.filter((pl.col("method") == method) & (pl.col("buffer") == b) & (pl.col("group") == last))
             out["buffer_sizes"][method][f"bs{b}"] = _cells(sel, tuple(m.summaries[1] for m in sweep.metrics))
     return out
 
@@ -89,24 +89,25 @@ def _last_row_means(results: Results, method: str, buffer: int, name: str, scale
 def write_plots(results: Results, out: Path) -> None:
     """Tidy CSVs for ``dvc plots``: one row per x value, one column per method (means over seeds)."""
     sweep = results.sweep
+    shorts = sweep.stream.shorts
     for metric in sweep.metrics:
         stem = f"per_task_{metric.key}"
         replay = {m: _last_row_means(results, m, sweep.main_buffer, metric.matrix, metric.scale) for m in sweep.methods}
         base = {m: _last_row_means(results, m, 0, metric.matrix, metric.scale) for m in BOUNDS}
-        base["cv"] = [results.reference["cv"][s][metric.key] * metric.scale for s in SHORTS]
+        base["cv"] = [results.reference["cv"][s][metric.key] * metric.scale for s in shorts]
         for suffix, cols in (("", replay), ("_baselines", base)):
             _write_csv(out / f"{stem}{suffix}.csv", ["task_index", "task", *cols],
-                       [[i + 1, s, *(cols[m][i] for m in cols)] for i, s in enumerate(SHORTS)])
-    v = results.values.filter(pl.col("group") == "IV")
+                       [[i + 1, s, *(cols[m][i] for m in cols)] for i, s in enumerate(shorts)])
+    v = results.values.filter(pl.col("group") == sweep.stream.last_group)
     for metric, stem in ((m.summaries[1], f"bwt_by_buffer_{m.key}") for m in sweep.metrics):
         rows = []
         for b in sweep.buffer_sizes:
             sel = v.filter((pl.col("buffer") == b) & (pl.col("metric") == metric))
             rows.append([b, *(sel.filter(pl.col("method") == m)["value"].mean() for m in sweep.methods)])
         _write_csv(out / f"{stem}.csv", ["buffer_size", *sweep.methods], rows)
-    comp = results.composition.filter((pl.col("buffer") == sweep.main_buffer) & (pl.col("task") == SHORTS[0]))
+    comp = results.composition.filter((pl.col("buffer") == sweep.main_buffer) & (pl.col("task") == shorts[0]))
     rows = []
-    for i, after in enumerate(SHORTS):
+    for i, after in enumerate(shorts):
         sel = comp.filter(pl.col("after") == after)
         rows.append([i + 1, after, *(sel.filter(pl.col("method") == m)["slots"].mean() for m in sweep.methods)])
     _write_csv(out / "memory_t1_slots.csv", ["after_task", "after", *sweep.methods], rows)
@@ -132,12 +133,12 @@ def _case_study_params(params: dict[str, Any], sweep: Sweep) -> tuple[list[Task]
     """``report.case_study``: its tasks, the snapshots to show (each in ``train.snapshots``), min travel, methods."""
     cs = get(params, "report.case_study")
     check_keys(cs, ("tasks", "after", "min_travel", "methods"), "report.case_study")
-    by_short = {t.short: t for t in TASKS}
     tasks = []
     for short in get(params, "report.case_study.tasks") or ():
-        if short not in by_short:
-            raise ParamsError(f"params.yaml: report.case_study.tasks: {short!r} is not one of {', '.join(SHORTS)}")
-        tasks.append(by_short[short])
+        if short not in sweep.stream.shorts:
+            raise ParamsError(f"params.yaml: report.case_study.tasks: {short!r} is not one of "
+                              f"{', '.join(sweep.stream.shorts)} (params.yaml stream)")
+        tasks.append(sweep.stream.by_short(short))
     if not tasks:
         raise ParamsError("params.yaml: report.case_study.tasks is empty; name at least one task (e.g. [MA, FT])")
     after = list(get(params, "report.case_study.after") or ())
@@ -209,7 +210,7 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     title = figures.figure_title(
         "case_study", f"test cases after successive tasks (seed {seed}, buffer {sweep.main_buffer}; target frame)\n"
                       "red: predicted heatmap, each panel scaled to its own peak (cells under 2 % of it blank)")
-    figures.case_study(cases, methods, after, title, path, results.sweep.labels)
+    figures.case_study(cases, methods, after, title, path, results.sweep.labels, sweep.stream.shorts)
 
 
 def write_figures(params: dict[str, Any], results: Results, fig_dir: Path) -> None:
@@ -226,12 +227,12 @@ def data_counts(results: Results) -> dict[str, dict[str, int]]:
     """Per task: training samples (``<runs_dir>/reference/metrics.json``) and test cases (the CV predictor's ``n``)."""
     cv = results.reference.get("cv", {})
     return {t.short: {"train_samples": int(results.train_samples.get(t.short, 0)),
-                      "test_cases": int(cv.get(t.short, {}).get("n", 0))} for t in TASKS}
+                      "test_cases": int(cv.get(t.short, {}).get("n", 0))} for t in results.sweep.stream.tasks}
 
 
-def _tracks_grid() -> list[str]:
+def _tracks_grid(stream: Stream) -> list[str]:
     """Fig. 5 (the tracks stage's per-scenario PNGs, ``reports/tracks/``) as a two-column markdown table."""
-    cells = [f"![{tracks_title(t.scenario)}](tracks/{t.scenario}.png)" for t in TASKS]
+    cells = [f"![{tracks_title(t.scenario, stream)}](tracks/{t.scenario}.png)" for t in stream.tasks]
     rows = ["| | |", "|---|---|"]
     for i in range(0, len(cells), 2):
         rows.append("| " + " | ".join(cells[i:i + 2] + [""] * (2 - len(cells[i:i + 2]))) + " |")
@@ -252,7 +253,7 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
         "Generated by `dvc repro` (stage `aggregate`); do not edit. `h2c-report tables` prints these tables, "
         "`h2c-report paper` puts the paper's beside them.",
         "",
-        f"Data: {source}; {train_samples:,} training samples over the {len(TASKS)} tasks; "
+        f"Data: {source}; {train_samples:,} training samples over the {len(sweep.stream)} tasks; "
         f"raster {get(params, 'preprocess.raster_resolution')} m/pixel. "
         f"Seeds {list(sweep.seeds)}; main buffer size {sweep.main_buffer}; "
         f"buffer sizes {list(sweep.buffer_sizes)}. Protocol: {json.dumps(params.get('train', {}))}.",
@@ -265,7 +266,7 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
             "Run `h2c-report paper` to see the paper's tables beside them.",
             "",
         ]
-    parts.append(to_markdown(data_table(data_counts(results), paper)))
+    parts.append(to_markdown(data_table(data_counts(results), results.sweep.stream, paper)))
     for metric in sweep.metrics:
         parts.append(to_markdown(group_table(metric, results.values, sweep, confidence)))
     for metric in sweep.metrics:
@@ -282,7 +283,7 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
         "",
         f"**Fig. 5: the scenarios** (stage `tracks`): the training tracks over each map, coloured by speed.",
         "",
-        *_tracks_grid(),
+        *_tracks_grid(sweep.stream),
         "",
     ]
     for name in ("R_matrices", "case_study", "per_task", "bwt_by_buffer"):

@@ -18,7 +18,7 @@ import polars as pl
 from pipeline.report.results import Sweep
 from pipeline.report.stats import Interval, paired, t_interval
 from pipeline.report.tables import seeds
-from pipeline.tasks import GROUPS, TASKS
+from pipeline.tasks import PAPER_STREAM
 
 #: The paper's headline figures (abstract, conclusion), as data/paper_results.json ``headline`` defines them.
 HEADLINE_MR = "mr_bwt_reduction_vs_vanilla_points"
@@ -68,63 +68,63 @@ class Headline:
 
 def headline(values: pl.DataFrame, sweep: Sweep, confidence: float, method: str = "h2c") -> Headline:
     """:class:`Headline` of ``method`` at the main buffer against Vanilla, paired by seed."""
-    out = []
+    out, groups = [], sweep.stream.bwt_groups
     for metric, combine in (("mr_bwt", lambda xs: sum(xs) / len(xs)), ("fde_bwt", sum)):
-        van = {g: seeds(values, "vanilla", 0, g, metric) for g in GROUPS}
-        ours = {g: seeds(values, method, sweep.main_buffer, g, metric) for g in GROUPS}
-        shared = sorted(set.intersection(*(set(van[g]) & set(ours[g]) for g in GROUPS)))
-        out.append(t_interval([combine([van[g][s] - ours[g][s] for g in GROUPS]) for s in shared], confidence))
+        van = {g: seeds(values, "vanilla", 0, g, metric) for g in groups}
+        ours = {g: seeds(values, method, sweep.main_buffer, g, metric) for g in groups}
+        shared = sorted(set.intersection(*(set(van[g]) & set(ours[g]) for g in groups)))
+        out.append(t_interval([combine([van[g][s] - ours[g][s] for g in groups]) for s in shared], confidence))
     return Headline(*out)
 
 
 def paper_headline(paper: dict) -> tuple[float, float]:
     """The same two figures recomputed from the paper's own Tables II and III (means)."""
     t2, t3 = paper["tables"]["II"]["values"], paper["tables"]["III"]["values"]
-    mr = sum(t3["Vanilla"][g]["mr_bwt"]["mean"] - t3["H2C"][g]["mr_bwt"]["mean"] for g in GROUPS) / len(GROUPS)
-    fde = sum(t2["Vanilla"][g]["fde_bwt"]["mean"] - t2["H2C"][g]["fde_bwt"]["mean"] for g in GROUPS)
+    mr = sum(t3["Vanilla"][g]["mr_bwt"]["mean"] - t3["H2C"][g]["mr_bwt"]["mean"] for g in PAPER_STREAM.groups) / len(PAPER_STREAM.groups)
+    fde = sum(t2["Vanilla"][g]["fde_bwt"]["mean"] - t2["H2C"][g]["fde_bwt"]["mean"] for g in PAPER_STREAM.groups)
     return mr, fde
 
 
-def _forgetting(values: pl.DataFrame, confidence: float, n_seeds: int) -> str:
+def _forgetting(values: pl.DataFrame, confidence: float, n_seeds: int, groups: dict[str, int]) -> str:
     parts, verdicts, everywhere = [], [], True
     for metric in ("fde_bwt", "mr_bwt"):
-        per = [seeds(values, "vanilla", 0, g, metric) for g in GROUPS]
+        per = [seeds(values, "vanilla", 0, g, metric) for g in groups]
         ivs = [t_interval(list(s.values()), confidence) for s in per]
         parts.append(f"{_name(metric)} {' / '.join(_num(_mean(s), metric) for s in per)} {_unit(metric)}")
-        above = [g for g, iv in zip(GROUPS, ivs) if iv.above_zero]
-        everywhere &= len(above) == len(GROUPS)
-        if len(above) == len(GROUPS):
+        above = [g for g, iv in zip(groups, ivs) if iv.above_zero]
+        everywhere &= len(above) == len(groups)
+        if len(above) == len(groups):
             where = "in every group"
         else:
-            held = [f"{g} ({_num(iv.lo, metric)} to {_num(iv.hi, metric)})" for g, iv in zip(GROUPS, ivs)
+            held = [f"{g} ({_num(iv.lo, metric)} to {_num(iv.hi, metric)})" for g, iv in zip(groups, ivs)
                     if not iv.above_zero]
             where = (f"in Groups {', '.join(above)}" if above else "in no group") + \
                     f"; it holds 0 (within seed noise of no forgetting) in {', '.join(held)}"
-        narrow = min(zip(GROUPS, ivs), key=lambda gi: gi[1].lo)
+        narrow = min(zip(groups, ivs), key=lambda gi: gi[1].lo)
         verdicts.append(f"for {_name(metric)} {where}" + (
             f" (narrowest: Group {narrow[0]}, {_num(narrow[1].lo, metric)} to {_num(narrow[1].hi, metric)} "
             f"{_unit(metric)})"
-            if len(above) == len(GROUPS) else ""))
+            if len(above) == len(groups) else ""))
     lead = "Vanilla forgets" if everywhere else "Vanilla's forgetting"
-    return (f"**{lead}**: {parts[0]} and {parts[1]} in Groups {'–'.join((next(iter(GROUPS)), list(GROUPS)[-1]))}; "
+    return (f"**{lead}**: {parts[0]} and {parts[1]} in Groups {'–'.join((next(iter(groups)), list(groups)[-1]))}; "
             f"the {confidence:.0%} t interval over the {n_seeds} seeds lies above 0 " + "; and ".join(verdicts) + ".")
 
 
-def _learns(values: pl.DataFrame, confidence: float) -> str | None:
+def _learns(values: pl.DataFrame, confidence: float, groups: dict[str, int]) -> str | None:
     if not values.filter(pl.col("method") == "cv").height:
         return None
     ratios, below = [], []
-    for g in GROUPS:
+    for g in groups:
         joint, cv = seeds(values, "joint", 0, g, "fde_avg"), seeds(values, "cv", 0, g, "fde_avg")
         ratios.append(_mean(joint) / _mean(cv))
         below.append(paired(cv, joint, confidence).below_zero)
-    lower = [g for g, b in zip(GROUPS, below) if b]
+    lower = [g for g, b in zip(groups, below) if b]
     every = "in every group" if all(below) else f"in Groups {', '.join(lower)}" if lower else "in no group"
     lead = "The predictor learns" if all(below) else "Joint against the constant-velocity floor"
     return (f"**{lead}**: Joint's FDE-AVG is {min(ratios):.2f}–{max(ratios):.2f} × the "
-            f"constant-velocity predictor's (CV) in Groups I–IV "
-            f"({' / '.join(_num(_mean(seeds(values, 'joint', 0, g, 'fde_avg')), 'fde') for g in GROUPS)} m against "
-            f"{' / '.join(_num(_mean(seeds(values, 'cv', 0, g, 'fde_avg')), 'fde') for g in GROUPS)} m): lower beyond seed "
+            f"constant-velocity predictor's (CV) in Groups {next(iter(groups))}–{list(groups)[-1]} "
+            f"({' / '.join(_num(_mean(seeds(values, 'joint', 0, g, 'fde_avg')), 'fde') for g in groups)} m against "
+            f"{' / '.join(_num(_mean(seeds(values, 'cv', 0, g, 'fde_avg')), 'fde') for g in groups)} m): lower beyond seed "
             f"noise {every}.")
 
 
@@ -144,7 +144,7 @@ def _ranking(ranked: list[tuple[str, dict[int, float]]], metric: str, confidence
 
 
 def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
-    group, out = list(GROUPS)[-1], []
+    group, out = list(sweep.stream.groups)[-1], []
     for metric in ("fde_bwt", "mr_bwt"):
         van = seeds(values, "vanilla", 0, group, metric)
         ranked = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)
@@ -161,7 +161,7 @@ def _replay(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
 
 
 def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
-    group, out = list(GROUPS)[-1], []
+    group, out = list(sweep.stream.groups)[-1], []
     for metric in ("fde_bwt", "mr_bwt"):
         cells = []
         for b in sweep.buffer_sizes:
@@ -179,7 +179,7 @@ def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
 
 
 def _extra(values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
-    group, out = list(GROUPS)[-1], []
+    group, out = list(sweep.stream.groups)[-1], []
     for extra in sweep.extra_rows:
         parts = []
         for metric in ("fde_avg", "fde_bwt"):
@@ -203,17 +203,19 @@ def _headline(values: pl.DataFrame, sweep: Sweep, confidence: float, paper: dict
     h = headline(values, sweep, confidence)
     stated = (paper or {}).get("headline", {})
     versus = (lambda key: f"; paper: {stated[key]}" if key in stated else "")
+    groups = list(sweep.stream.bwt_groups)
     return (f"**The paper's headline measures** on these runs (buffer {sweep.main_buffer}): H2C reduces MR-BWT "
-            f"against Vanilla by {_num(h.mr_points.mean, 'mr')} points (mean over Groups I–IV of Vanilla − H2C"
+            f"against Vanilla by {_num(h.mr_points.mean, 'mr')} points (mean over Groups {groups[0]}–{groups[-1]} of "
+            f"Vanilla − H2C"
             f"{versus(HEADLINE_MR)}), {noise(h.mr_points, 'mr', confidence, 'the per-seed figure')}; "
-            f"and FDE-BWT by {_num(h.fde_m.mean, 'fde')} m (the sum over the four groups, as the paper computes its "
+            f"and FDE-BWT by {_num(h.fde_m.mean, 'fde')} m (the sum over the {len(groups)} groups, as the paper computes its "
             f"figure{versus(HEADLINE_FDE)}), {noise(h.fde_m, 'fde', confidence, 'the per-seed figure')}.")
 
 
 def _memory(memory: pl.DataFrame | None, sweep: Sweep) -> str | None:
     if memory is None or not memory.height:
         return None
-    last, first = TASKS[-1].short, TASKS[0].short
+    last, first = sweep.stream.shorts[-1], sweep.stream.shorts[0]
     sel = memory.filter((pl.col("buffer") == sweep.main_buffer) & (pl.col("after") == last) & (pl.col("task") == first))
     parts = []
     for m in [*sweep.methods, *sweep.extra_methods]:
@@ -224,16 +226,17 @@ def _memory(memory: pl.DataFrame | None, sweep: Sweep) -> str | None:
             parts.append(f"{sweep.label(m)} {span}")
     note = " (H2C: its two buffers, M_sp and M_cp, together; `buffer.json` does not split them)" \
         if "h2c" in sweep.methods else ""
-    return (f"**Memory** (`reports/figures/buffer_composition.png`): after all {len(TASKS)} tasks, slots of the "
+    return (f"**Memory** (`reports/figures/buffer_composition.png`): after all {len(sweep.stream)} tasks, slots of the "
             f"{sweep.main_buffer} holding T1 ({first}) samples, range over seeds: {', '.join(parts)}{note}; an even "
-            f"share would be {sweep.main_buffer // len(TASKS)}.")
+            f"share would be {sweep.main_buffer // len(sweep.stream)}.")
 
 
 def claims(values: pl.DataFrame, sweep: Sweep, confidence: float, memory: pl.DataFrame | None = None,
            paper: dict | None = None) -> list[str]:
     """The markdown bullets of "What the numbers show", in order; each sentence from the numbers."""
     n = len(sweep.seeds)
-    bullets = [_forgetting(values, confidence, n), _learns(values, confidence), _replay(values, sweep, confidence),
+    bullets = [_forgetting(values, confidence, n, sweep.stream.bwt_groups), _learns(values, confidence, sweep.stream.groups),
+               _replay(values, sweep, confidence),
                _by_buffer(values, sweep, confidence), *_extra(values, sweep, confidence),
                _headline(values, sweep, confidence, paper), _memory(memory, sweep)]
     return [f"- {b}" for b in bullets if b]

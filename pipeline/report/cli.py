@@ -43,7 +43,6 @@ from pipeline.report.tables import (
     to_markdown,
     to_rich,
 )
-from pipeline.tasks import GROUPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Tables and figures of the H2C reproduction.")
 #: The paper's method names -> this project's.
@@ -102,10 +101,11 @@ def _load(reports: Path) -> tuple[pl.DataFrame, Sweep, dict[str, Any]]:
                          f"seed {r['seed']}, group {r['group']}, metric {r['metric']}; expected one row per key "
                          "(a duplicated row would bias the mean); rerun `dvc repro aggregate`")
     names = list(sweep.summary_names)
-    unknown = values.filter(~pl.col("group").is_in(list(GROUPS)) | ~pl.col("metric").is_in(names))
+    groups = list(sweep.stream.groups)
+    unknown = values.filter(~pl.col("group").is_in(groups) | ~pl.col("metric").is_in(names))
     if unknown.height:
         r = unknown.row(0, named=True)
-        raise InputError(f"{runs}: group {r['group']!r} / metric {r['metric']!r}: expected groups {', '.join(GROUPS)} "
+        raise InputError(f"{runs}: group {r['group']!r} / metric {r['metric']!r}: expected groups {', '.join(groups)} "
                          f"and metrics {', '.join(names)} (declared in {sweep_file})")
     expected = {(m, b, s) for m, b, s in ((k.method, k.buffer, k.seed) for k in sweep.runs())}
     found = set(values.select("method", "buffer", "seed").unique().iter_rows())
@@ -123,10 +123,10 @@ def _tables(values: pl.DataFrame, sweep: Sweep, meta: dict[str, Any], groups: li
             metrics: list[str], data: bool = False, paper: dict[str, Any] | None = None) -> list[Table]:
     """Tables II-IV of ``groups`` and ``metrics``; with ``data``, Table I first (the paper's columns from ``paper``)."""
     confidence = float(meta.get("confidence", 0.95))
-    out = [data_table(meta["data"], paper)] if data and isinstance(meta.get("data"), dict) else []
+    out = [data_table(meta["data"], sweep.stream, paper)] if data and isinstance(meta.get("data"), dict) else []
     chosen = [m for m in sweep.metrics if m.key in metrics]
     out += [group_table(m, values, sweep, confidence, tuple(groups)) for m in chosen]
-    if "IV" in groups:
+    if sweep.stream.last_group in groups:
         out += [buffer_table(values, sweep, confidence, meta.get("train_samples"), m) for m in chosen]
     return out
 
@@ -152,12 +152,13 @@ def _emit(tables: list[Table], fmt: Format, out: Optional[Path], console: Consol
     console.print(f"wrote {out}", highlight=False)
 
 
-def _check_groups(group: Optional[list[str]]) -> list[str]:
-    groups = group or list(GROUPS)
-    bad = [g for g in groups if g not in GROUPS]
+def _check_groups(group: Optional[list[str]], sweep: Sweep) -> list[str]:
+    known = list(sweep.stream.groups)
+    groups = group or known
+    bad = [g for g in groups if g not in known]
     if bad:
-        raise InputError(f"--group {bad[0]!r}: expected one of {', '.join(GROUPS)}")
-    return [g for g in GROUPS if g in groups]
+        raise InputError(f"--group {bad[0]!r}: expected one of {', '.join(known)} (params.yaml groups)")
+    return [g for g in known if g in groups]
 
 
 def _check_metrics(metric: Optional[list[str]], sweep: Sweep, default: list[str] | None = None) -> list[str]:
@@ -188,7 +189,7 @@ def tables(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opt
     metrics = _check_metrics(metric, sweep)
     paper = load_paper(PAPER_FILE) if PAPER_FILE.is_file() else None
     every = group is None and metric is None  # Table I with the full set only
-    _emit(_tables(values, sweep, meta, _check_groups(group), metrics, every, paper), fmt, out,
+    _emit(_tables(values, sweep, meta, _check_groups(group, sweep), metrics, every, paper), fmt, out,
           Console(stderr=out is None and fmt is not Format.rich))
 
 
@@ -260,8 +261,8 @@ def paper(fmt: Format = FORMAT, group: Optional[list[str]] = GROUP, metric: Opti
     """The paper's published Tables I-IV beside this project's, same layout, each labelled; then the paper's
     headline numbers (as stated, from its tables, on this project's runs)."""
     published = load_paper(paper_file)
-    groups = _check_groups(group)
     values, sweep, meta = _load(reports)
+    groups = _check_groups(group, sweep)
     metrics = _check_metrics(metric, sweep, [m.key for m in sweep.metrics if m.table])  # default: the paper's
     ours = _tables(values, sweep, meta, groups, metrics, data=True, paper=published)
     for t in ours:

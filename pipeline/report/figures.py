@@ -29,9 +29,7 @@ import polars as pl  # noqa: E402
 from pipeline.io import atomic_path  # noqa: E402
 from pipeline.metric import Metric  # noqa: E402
 from pipeline.report.results import Results, Sweep  # noqa: E402
-from pipeline.tasks import GROUPS, TASKS  # noqa: E402
 
-SHORTS = [t.short for t in TASKS]
 DPI = 110
 #: This project's figure files -> the paper's figure numbers (Fig. 5, the scenarios, is reports/tracks/).
 FIGURES: dict[str, int] = {"R_matrices": 6, "case_study": 7, "per_task": 8, "bwt_by_buffer": 9}
@@ -62,7 +60,8 @@ def r_matrices(results: Results, path: Path) -> None:
     sweep = results.sweep
     methods = [m for m in sweep.table_methods if m != "joint"]
     metrics = paper_metrics(sweep)
-    n = GROUPS["I"]
+    first, n = next(iter(sweep.stream.groups.items()))  # the first group (the paper: Group I, T1-T5)
+    shorts = list(sweep.stream.shorts)
     fig, axes = plt.subplots(len(metrics), len(methods), figsize=(2.4 * len(methods), 2.6 * len(metrics)), squeeze=False)
     for i, metric in enumerate(metrics):
         mats = [results.stack(m, sweep.buffer_of(m), metric.matrix).mean(axis=0)[:n, :n] * metric.scale for m in methods]
@@ -74,42 +73,43 @@ def r_matrices(results: Results, path: Path) -> None:
                 if np.isfinite(v):
                     ax.text(c, r, f"{v:.1f}", ha="center", va="center", fontsize=6.5,
                             color="white" if v > 0.55 * vmax else "black")
-            ax.set_xticks(range(n), SHORTS[:n], fontsize=7)
-            ax.set_yticks(range(n), [f"after {s}" for s in SHORTS[:n]] if j == 0 else [], fontsize=7)
+            ax.set_xticks(range(n), shorts[:n], fontsize=7)
+            ax.set_yticks(range(n), [f"after {s}" for s in shorts[:n]] if j == 0 else [], fontsize=7)
             ax.set_title(f"{results.sweep.label(method)}: {metric.label} ({metric.unit})", fontsize=9)
-    fig.suptitle(figure_title("R_matrices", f"Group I result matrices (buffer {sweep.main_buffer}, mean over "
+    fig.suptitle(figure_title("R_matrices", f"Group {first} result matrices (buffer {sweep.main_buffer}, mean over "
                                             f"{len(sweep.seeds)} seeds)"), fontsize=10)
     _save(fig, path)
 
 
 def per_task(results: Results, path: Path) -> None:
     sweep = results.sweep
-    last = len(TASKS) - 1
+    shorts = list(sweep.stream.shorts)
+    last = len(shorts) - 1
     metrics = paper_metrics(sweep)
     fig, axes = plt.subplots(1, len(metrics), figsize=(6 * len(metrics), 4.0), layout="constrained", squeeze=False)
-    x = np.arange(len(TASKS))
+    x = np.arange(len(shorts))
     for ax, metric in zip(axes[0], metrics):
         for method in sweep.table_methods:
             rows = results.stack(method, sweep.buffer_of(method), metric.matrix)[:, last] * metric.scale
-            mean, std = rows.mean(axis=0), rows.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(len(TASKS))
+            mean, std = rows.mean(axis=0), rows.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(len(shorts))
             ax.plot(x, mean, marker="o", label=results.sweep.label(method), linestyle="--" if method == "joint" else "-")
             ax.fill_between(x, mean - std, mean + std, alpha=0.15)
         if results.reference.get("cv"):
-            ax.plot(x, [results.reference["cv"][s][metric.key] * metric.scale for s in SHORTS], color="grey", linestyle=":",
+            ax.plot(x, [results.reference["cv"][s][metric.key] * metric.scale for s in shorts], color="grey", linestyle=":",
                     label=results.sweep.label("cv"))
-        ax.set_xticks(x, [f"T{i + 1} {s}" for i, s in enumerate(SHORTS)], fontsize=8)
+        ax.set_xticks(x, [f"T{i + 1} {s}" for i, s in enumerate(shorts)], fontsize=8)
         ax.set_xlabel("task (stream order)")
         ax.set_ylabel(f"{metric.label} ({metric.unit})")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8, ncol=2)
-    fig.suptitle(figure_title("per_task", f"per-task error after all {len(TASKS)} tasks (mean ± {STD}, over "
+    fig.suptitle(figure_title("per_task", f"per-task error after all {len(shorts)} tasks (mean ± {STD}, over "
                                           f"{len(sweep.seeds)} seeds; buffer {sweep.main_buffer})"), fontsize=10)
     _save(fig, path)
 
 
 def bwt_by_buffer(results: Results, path: Path) -> None:
     sweep = results.sweep
-    v = results.values.filter(pl.col("group") == "IV")
+    v = results.values.filter(pl.col("group") == sweep.stream.last_group)
     metrics = paper_metrics(sweep)
     fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4.0), layout="constrained", squeeze=False)
     sizes = list(sweep.buffer_sizes)
@@ -141,21 +141,22 @@ def bwt_by_buffer(results: Results, path: Path) -> None:
 
 def buffer_composition(results: Results, path: Path) -> None:
     sweep = results.sweep
+    shorts = list(sweep.stream.shorts)
     comp = results.composition
     methods = [*sweep.methods, *sweep.extra_methods]
     fig, axes = plt.subplots(1, len(methods), figsize=(2.8 * len(methods), 3.4), squeeze=False, sharey=True)
-    colors = plt.get_cmap("tab10")(np.arange(len(TASKS)))
+    colors = plt.get_cmap("tab10")(np.arange(len(shorts)))
     for ax, method in zip(axes[0], methods):
         sel = comp.filter((pl.col("method") == method) & (pl.col("buffer") == sweep.main_buffer))
         mean = sel.group_by("after", "task").agg(pl.col("slots").mean())
-        grid = np.zeros((len(TASKS), len(TASKS)))
+        grid = np.zeros((len(shorts), len(shorts)))
         for after, task, slots in mean.iter_rows():
-            grid[SHORTS.index(after), SHORTS.index(task)] = slots
-        bottom = np.zeros(len(TASKS))
-        for t in range(len(TASKS)):
-            ax.bar(np.arange(len(TASKS)), grid[:, t], bottom=bottom, color=colors[t], label=SHORTS[t], width=0.8)
+            grid[shorts.index(after), shorts.index(task)] = slots
+        bottom = np.zeros(len(shorts))
+        for t in range(len(shorts)):
+            ax.bar(np.arange(len(shorts)), grid[:, t], bottom=bottom, color=colors[t], label=shorts[t], width=0.8)
             bottom += grid[:, t]
-        ax.set_xticks(np.arange(len(TASKS)), SHORTS, fontsize=7, rotation=45)
+        ax.set_xticks(np.arange(len(shorts)), shorts, fontsize=7, rotation=45)
         ax.set_title(results.sweep.label(method), fontsize=9)
         ax.set_xlabel("after task", fontsize=8)
     axes[0, 0].set_ylabel(f"memory slots (of {sweep.main_buffer})")
@@ -165,7 +166,7 @@ def buffer_composition(results: Results, path: Path) -> None:
 
 
 def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[int], title: str, path: Path,
-               labels: dict[str, str]) -> None:
+               labels: dict[str, str], shorts: Sequence[str]) -> None:
     """Draw the case-study grid: one row per (case, method), one column per snapshot ``after[j]`` (tasks
     learned). Each case is a dict with ``label``, ``task`` (0-based index of its task), ``lanes`` (lane
     boundary polylines [P, 2]), ``agents`` [A, T, F], ``valid`` [A, T], ``future`` [30, 2] (target frame, m)
@@ -203,8 +204,8 @@ def case_study(cases: Sequence[dict], methods: Sequence[str], after: Sequence[in
             ax.set_xlim(X_MIN, X_MAX)
             ax.set_ylim(Y_MIN, Y_MAX)
             ax.set_aspect("equal")
-            learned = "" if k > case["task"] else f" ({SHORTS[case['task']]} not yet learned)"
-            ax.set_title(f"{case['label']}\n{labels.get(methods[i], methods[i])}, after T{k} {SHORTS[k - 1]}{learned}\n"
+            learned = "" if k > case["task"] else f" ({shorts[case['task']]} not yet learned)"
+            ax.set_title(f"{case['label']}\n{labels.get(methods[i], methods[i])}, after T{k} {shorts[k - 1]}{learned}\n"
                          f"FDE {p['fde']:.2f} m", fontsize=8)
             ax.tick_params(labelsize=7)
             if j == 0:

@@ -27,7 +27,7 @@ import polars as pl
 from pipeline.errors import InputError, clip
 from pipeline.metric import Metric, summary_names
 from pipeline.params import ParamsError, check_keys, get, run_dir
-from pipeline.tasks import GROUPS, TASKS
+from pipeline.tasks import PAPER_STREAM, Stream
 
 #: The memory-free methods that frame Tables II-III (the lower and the upper bound), always run.
 BOUNDS: tuple[str, ...] = ("vanilla", "joint")
@@ -94,6 +94,7 @@ class Sweep:
     memory_free: tuple[str, ...] = BOUNDS
     labels: dict[str, str] = field(default_factory=dict)
     metrics: tuple[Metric, ...] = ()  # the declared metrics (pipeline.metric), in order
+    stream: Stream = PAPER_STREAM  # params.yaml stream and groups
 
     @classmethod
     def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Sweep:
@@ -139,20 +140,20 @@ class Sweep:
 
         return cls(seeds, main, lists["methods"], sizes, lists["extra_methods"], check_runs_dir(params, source),
                    lists["memory_free"], {name: spec.label for name, spec in known.items()} | REFERENCE_LABELS,
-                   declared())
+                   declared(), Stream.from_params(params, source))
 
     def to_json(self) -> dict[str, Any]:
         """The sweep as ``reports/sweep.json`` records it (read back by :meth:`from_json`)."""
         return {"seeds": list(self.seeds), "main_buffer": self.main_buffer, "methods": list(self.methods),
                 "buffer_sizes": list(self.buffer_sizes), "extra_methods": list(self.extra_methods),
                 "memory_free": list(self.memory_free), "runs_dir": str(self.runs_dir), "labels": dict(self.labels),
-                "metrics": [m.to_json() for m in self.metrics]}
+                "metrics": [m.to_json() for m in self.metrics], **self.stream.to_json()}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Sweep:
         return cls(tuple(data["seeds"]), data["main_buffer"], tuple(data["methods"]), tuple(data["buffer_sizes"]),
                    tuple(data["extra_methods"]), Path(data["runs_dir"]), tuple(data["memory_free"]),
-                   dict(data["labels"]), tuple(Metric.from_json(m) for m in data["metrics"]))
+                   dict(data["labels"]), tuple(Metric.from_json(m) for m in data["metrics"]), Stream.from_json(data))
 
     @property
     def summary_names(self) -> tuple[str, ...]:
@@ -265,10 +266,9 @@ def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _matrix(data: dict[str, Any], metric: Metric, path: Path) -> np.ndarray:
+def _matrix(data: dict[str, Any], metric: Metric, path: Path, n: int) -> np.ndarray:
     name = metric.matrix
     rows = data.get(name)
-    n = len(TASKS)
     if not isinstance(rows, list) or len(rows) != n or any(not isinstance(r, list) or len(r) != n for r in rows):
         raise MissingRunError(f"{path}: {name} must be a {n} x {n} matrix")
     for r, row in enumerate(rows):
@@ -283,7 +283,8 @@ def _matrix(data: dict[str, Any], metric: Metric, path: Path) -> np.ndarray:
     return np.array([[np.nan if v is None else float(v) for v in r] for r in rows])
 
 
-def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str, names: tuple[str, ...]) -> None:
+def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str, names: tuple[str, ...],
+                  known: dict[str, int]) -> None:
     """Every group summary is a finite number (or null where undefined) and equals what the run's R matrices
     give (:func:`pipeline.train.metrics.group_summary`): a hand-edited summary or matrix is named. Joint's BWT is
     null (Joint learns every task at once: it has no backward transfer)."""
@@ -292,10 +293,10 @@ def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, meth
     if not isinstance(groups, dict):
         raise MissingRunError(f"{path}: 'groups' is {clip(groups)}; expected a mapping of group summaries")
     with np.errstate(all="ignore"):
-        expected = group_summary(matrices, {g: GROUPS[g] for g in groups if g in GROUPS})
+        expected = group_summary(matrices, {g: known[g] for g in groups if g in known})
     for group, values in groups.items():
-        if group not in GROUPS:
-            raise MissingRunError(f"{path}: groups.{clip(group)}: not a group (expected {', '.join(GROUPS)})")
+        if group not in known:
+            raise MissingRunError(f"{path}: groups.{clip(group)}: not a group (expected {', '.join(known)})")
         if not isinstance(values, dict):
             raise MissingRunError(f"{path}: groups.{group} is {clip(values)}; expected a mapping of metrics")
         for metric, value in values.items():
@@ -314,16 +315,16 @@ def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, meth
                                       "edited or is corrupt; rerun the run")
 
 
-def _check_buffer(buffer: Any, key: RunKey, path: Path) -> list[dict]:
+def _check_buffer(buffer: Any, key: RunKey, path: Path, stream: Stream) -> list[dict]:
     """``after_each_task``: per task, non-negative integer slots summing to at most the buffer size."""
-    shorts = {t.short for t in TASKS}
+    shorts = set(stream.shorts)
     if not isinstance(buffer, list):
         raise MissingRunError(f"{path}: after_each_task is {clip(buffer)}; expected a list, one entry per task")
     for i, entry in enumerate(buffer):
         slots = entry.get("slots") if isinstance(entry, dict) else None
         if not isinstance(slots, dict) or entry.get("after") not in shorts or set(slots) - shorts:
             raise MissingRunError(f"{path}: after_each_task[{i}] must hold 'after' (a task) and 'slots' "
-                                  f"{{task: count}} over the tasks {', '.join(t.short for t in TASKS)}")
+                                  f"{{task: count}} over the tasks {', '.join(stream.shorts)}")
         bad = [t for t, v in slots.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
         if bad:
             raise MissingRunError(f"{path}: after_each_task[{i}].slots.{bad[0]} is {clip(slots[bad[0]])}; expected "
@@ -341,17 +342,22 @@ def load_run(sweep: Sweep, key: RunKey) -> tuple[dict[str, np.ndarray], dict[str
     for name, expected in (("method", key.method), ("seed", key.seed)):
         if data.get(name) != expected:
             raise MissingRunError(f"{path}: holds {name} {data.get(name)!r}, expected {expected!r} ({key.describe()})")
-    missing = sorted(set(GROUPS) - set(data.get("groups", {})))
+    stream = sweep.stream
+    if data.get("tasks") != list(stream.shorts):
+        raise MissingRunError(f"{path}: trained on the tasks {clip(data.get('tasks'))}, but the stream is "
+                              f"{', '.join(stream.shorts)} (params.yaml stream); rerun it with "
+                              f"{make_command(sweep.run_dir(key))}")
+    missing = sorted(set(stream.groups) - set(data.get("groups", {})))
     if missing:
         done = len(data.get("rows_done", []))
         raise MissingRunError(
-            f"{path}: incomplete run ({key.describe()}): {done} of {len(TASKS)} tasks done, groups {', '.join(missing)} "
+            f"{path}: incomplete run ({key.describe()}): {done} of {len(stream)} tasks done, groups {', '.join(missing)} "
             f"missing; finish it with {make_command(sweep.run_dir(key))}"
         )
-    matrices = {m.matrix: _matrix(data, m, path) for m in sweep.metrics}
-    _check_groups(data["groups"], matrices, path, key.method, sweep.summary_names)
+    matrices = {m.matrix: _matrix(data, m, path, len(stream)) for m in sweep.metrics}
+    _check_groups(data["groups"], matrices, path, key.method, sweep.summary_names, stream.groups)
     buffer_path = sweep.run_dir(key) / "buffer.json"
-    buffer = _check_buffer(_read_json(buffer_path, key, sweep).get("after_each_task", []), key, buffer_path)
+    buffer = _check_buffer(_read_json(buffer_path, key, sweep).get("after_each_task", []), key, buffer_path, stream)
     return matrices, data["groups"], buffer
 
 
@@ -379,7 +385,7 @@ def load_results(sweep: Sweep) -> Results:
     if not isinstance(reference, dict):
         raise MissingRunError(f"{ref_path}: 'predictors' is {clip(reference)}; expected a mapping")
     for name, per_task in reference.items():
-        shorts = [t.short for t in TASKS]
+        shorts = list(sweep.stream.shorts)
         if not isinstance(per_task, dict) or set(per_task) != set(shorts):
             raise MissingRunError(f"{ref_path}: predictor {name} must hold the tasks {', '.join(shorts)}")
         for t in shorts:
@@ -388,7 +394,7 @@ def load_results(sweep: Sweep) -> Results:
                 if not _number(v) or v < 0:
                     raise MissingRunError(f"{ref_path}: predictors.{name}.{t}.{k} is {clip(v)}; expected a finite "
                                           "number >= 0")
-        for group, n in GROUPS.items():
+        for group, n in sweep.stream.groups.items():
             tasks = shorts[:n]
             for m in sweep.metrics:
                 avg = float(np.mean([per_task[t][m.key] for t in tasks])) * m.scale

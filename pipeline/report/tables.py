@@ -21,7 +21,7 @@ from rich.table import Table as RichTable
 from pipeline.metric import Metric
 from pipeline.report.results import Sweep
 from pipeline.report.stats import paired
-from pipeline.tasks import GROUPS, TASKS
+from pipeline.tasks import Stream
 
 REFERENCE_METHODS: tuple[str, ...] = ("cv", "ctra")
 
@@ -120,9 +120,10 @@ def group_title(metric: Metric) -> str:
 
 
 def group_table(metric: Metric, values: pl.DataFrame, sweep: Sweep, confidence: float,
-                groups: tuple[str, ...] = tuple(GROUPS)) -> Table:
+                groups: tuple[str, ...] | None = None) -> Table:
     """AVG and BWT of ``metric`` per group (Table II: FDE, III: MR; a metric outside the paper: its key as the
     table's id), main rows / extra rows / references."""
+    groups = tuple(sweep.stream.groups) if groups is None else groups
     cols = [(g, s) for g in groups for s in metric.summaries]
 
     def row(method: str) -> Row:
@@ -144,10 +145,11 @@ def group_table(metric: Metric, values: pl.DataFrame, sweep: Sweep, confidence: 
 
 
 def buffer_table(values: pl.DataFrame, sweep: Sweep, confidence: float, train_samples: int | None,
-                 metric: Metric, group: str = "IV") -> Table:
+                 metric: Metric, group: str | None = None) -> Table:
     """Table IV: Group IV BWT of ``metric`` (the paper: FDE) of the replay methods by buffer size, with the
     buffer-to-data ratio."""
     bwt = metric.summaries[1]
+    group = sweep.stream.last_group if group is None else group
     rows = [
         Row(m, sweep.label(m), [summarise(seeds(values, m, b, group, bwt)) for b in sweep.buffer_sizes])
         for m in sweep.methods
@@ -162,7 +164,7 @@ def buffer_table(values: pl.DataFrame, sweep: Sweep, confidence: float, train_sa
     )
 
 
-def data_table(data: dict[str, dict[str, int]], paper: dict | None = None) -> Table:
+def data_table(data: dict[str, dict[str, int]], stream: Stream, paper: dict | None = None) -> Table:
     """Table I: per task, the training samples and test cases of the data used (``data[short]`` with
     ``train_samples`` and ``test_cases``), beside the paper's when given (data/paper_results.json); the
     groups in the caption."""
@@ -170,7 +172,7 @@ def data_table(data: dict[str, dict[str, int]], paper: dict | None = None) -> Ta
     if paper:
         columns += ["paper: train samples", "paper: test cases"]
     rows, totals = [], [0.0] * len(columns)
-    for t in TASKS:
+    for t in stream.tasks:
         counts = [data.get(t.short, {}).get("train_samples"), data.get(t.short, {}).get("test_cases")]
         if paper:
             counts += [paper["table_I_train_samples"].get(t.short), paper["val_cases"].get(t.short)]
@@ -178,7 +180,7 @@ def data_table(data: dict[str, dict[str, int]], paper: dict | None = None) -> Ta
                         [Cell(None if c is None else float(c), None, 1) for c in counts]))
         totals = [a + (c or 0) for a, c in zip(totals, counts)]
     total = [Row("total", "all tasks", [Cell(v, None, 1) for v in totals])]
-    groups = [f"Group {g}: T1–T{n} ({', '.join(t.short for t in TASKS[:n])})" for g, n in GROUPS.items()]
+    groups = [f"Group {g}: T1–T{n} ({', '.join(stream.shorts[:n])})" for g, n in stream.groups.items()]
     caption = ("Training samples: targets of the train split; test cases: the val split, one target per case. "
                + "; ".join(groups) + ".")
     title = "Table I: the data per task" + (", beside the paper's (INTERACTION)" if paper else "")

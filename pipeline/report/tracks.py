@@ -23,7 +23,7 @@ from mpl_toolkits.axes_grid1 import make_axes_locatable  # noqa: E402
 
 from pipeline.io import atomic_path  # noqa: E402
 from pipeline.sim.quality import lanelet_coverage, overlap_share, yaw_rate_stats  # noqa: E402
-from pipeline.tasks import TASKS  # noqa: E402
+from pipeline.tasks import Stream  # noqa: E402
 
 DPI = 110
 MAX_POINTS = 200_000  #: positions drawn per figure at most (every k-th row beyond that)
@@ -32,14 +32,15 @@ WIDTH = 8.0  #: figure width (inches) of the map axes; the height follows the ma
 MARGIN = 5.0  #: metres around the map's extent
 
 
-def figure_title(scenario: str) -> str:
-    """``Fig. 5 (T8 ZS0): DR_CHN_Merging_ZS0`` for a scenario of the stream, else ``Fig. 5: <scenario>``."""
-    task = next((t for t in TASKS if t.scenario == scenario), None)
+def figure_title(scenario: str, stream: Stream) -> str:
+    """``Fig. 5 (T8 ZS0): DR_CHN_Merging_ZS0`` for a scenario of ``stream``, else ``Fig. 5: <scenario>``."""
+    task = next((t for t in stream.tasks if t.scenario == scenario), None)
     where = f" (T{task.index + 1} {task.short})" if task else ""
     return f"Fig. {FIG_NUMBER}{where}: {scenario}"
 
 
-def tracks_figure(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: str, path: Path) -> dict[str, float]:
+def tracks_figure(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: str, path: Path,
+                  title: str | None = None) -> dict[str, float]:
     """Draw ``df``'s tracks (INTERACTION columns) over ``lmap`` into the PNG ``path``; returns the
     quality numbers shown in the title (overlap share, yaw-change p99 in deg/s per frame, coverage)."""
     if df.height == 0:
@@ -68,7 +69,7 @@ def tracks_figure(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: st
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(
-        f"{figure_title(scenario)}: {d['case_id'].n_unique()} cases; lanelets used "
+        f"{title or f'Fig. {FIG_NUMBER}: {scenario}'}: {d['case_id'].n_unique()} cases; lanelets used "
         f"{100 * stats['lanelet_coverage']:.0f} %\n"
         f"car footprints overlap in {100 * stats['overlap_share']:.2f} % of frames; "
         f"yaw-rate change p99 {stats['yaw_change_p99']:.1f} deg/s per frame",

@@ -24,7 +24,7 @@ from pipeline.data.loader import load_samples
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import write_json
 from pipeline.params import get, load_params
-from pipeline.tasks import TASKS
+from pipeline.tasks import Stream
 from pipeline.train.reference import REFERENCES, evaluate_reference
 
 DEFAULT_OUT = Path("runs/reference/metrics.json")
@@ -36,23 +36,24 @@ def main(
     out: Path = typer.Option(DEFAULT_OUT, "--out", help="Output JSON file."),
 ) -> None:
     """Evaluate the constant-velocity and CTRA predictors on the test set (val split) of every task."""
-    samples_dir = Path(get(load_params(params), "data.samples_dir"))
+    p = load_params(params)
+    samples_dir, tasks = Path(get(p, "data.samples_dir", str(params))), Stream.from_params(p, str(params)).tasks
     results: dict[str, dict[str, dict[str, float]]] = {name: {} for name in REFERENCES}
-    for task in TASKS:
+    for task in tasks:
         test = load_samples(samples_dir / "val" / f"{task.scenario}.parquet").tensors
         for name in REFERENCES:
             results[name][task.short] = evaluate_reference(name, test)
     train_samples = {}
-    for task in TASKS:
+    for task in tasks:
         path = samples_dir / "train" / f"{task.scenario}.parquet"
         try:
             train_samples[task.short] = pq.ParquetFile(path).metadata.num_rows
         except (OSError, pa.ArrowInvalid) as exc:
             raise InputError(f"{path}: cannot read the training samples' row count ({str(exc)[:80]})") from None
-    write_json(out, {"tasks": [t.short for t in TASKS], "train_samples": train_samples, "predictors": results})
+    write_json(out, {"tasks": [t.short for t in tasks], "train_samples": train_samples, "predictors": results})
     table = Table(title="reference predictors: FDE (m) / MR (%) per task")
     table.add_column("predictor")
-    for task in TASKS:
+    for task in tasks:
         table.add_column(task.short, justify="right")
     for name, per_task in results.items():
         table.add_row(name, *(f"{r['fde']:.2f} / {100 * r['mr']:.0f}" for r in per_task.values()))

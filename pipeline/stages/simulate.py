@@ -28,8 +28,9 @@ from pipeline.data.maps import load_scenario_map
 from pipeline.params import ParamsError, check_data_section, check_keys, get, load_params, number
 from pipeline.progress import progress_bar
 from pipeline.sim.output import claim_out_dir
-from pipeline.sim.simulate import SimConfig, simulate_scenario
-from pipeline.tasks import SCENARIOS, TASKS, task_by_scenario
+from pipeline.sim.config import SimConfig
+from pipeline.sim.simulate import simulate_scenario
+from pipeline.tasks import Stream, stream_entry
 
 #: The stage's own keys of the ``simulate`` section (the rest are :class:`SimConfig` fields).
 STAGE_KEYS: tuple[str, ...] = ("out_dir", "seed", "profile", "profiles")
@@ -39,7 +40,7 @@ MAX_COUNT = 10_000_000
 @clean_errors
 def main(
     params: Path = typer.Option(Path("params.yaml"), "--params", help="Parameters file."),
-    scenario: Optional[str] = typer.Option(None, "--scenario", help="Full scenario name (default: all eight)."),
+    scenario: Optional[str] = typer.Option(None, "--scenario", help="Full scenario name (default: every one of params.yaml stream)."),
 ) -> None:
     """Simulate train and val tracks of ``scenario`` (or all scenarios) and write the CSVs."""
     p = load_params(params)
@@ -60,16 +61,20 @@ def main(
         raise ParamsError(f"{source}: simulate.profile is {clip(profile)}; expected one of simulate.profiles: {known}")
     counts = profiles[profile]
     check_keys(counts, ("train_samples", "val_cases"), f"simulate.profiles.{profile}", source)
-    shorts = [t.short for t in TASKS]
     for key in ("train_samples", "val_cases"):
-        check_keys(counts.get(key, {}), shorts, f"simulate.profiles.{profile}.{key}", source)
+        if not isinstance(counts.get(key), dict):
+            raise ParamsError(f"{source}: simulate.profiles.{profile}.{key} is {clip(counts.get(key))}; expected a "
+                              "count per task short name")
     console = Console()
-    scenarios = [scenario] if scenario else list(SCENARIOS)
-    configs = {sc: SimConfig.from_params(section, source, task_by_scenario(sc).short) for sc in scenarios}
+    # one scenario reads its own stream entry only (what its DVC stage declares); all: the whole stream
+    tasks = [stream_entry(p, scenario, source)] if scenario else list(Stream.from_params(p, source).tasks)
+    scenarios = [t.scenario for t in tasks]
+    shorts = {t.scenario: t.short for t in tasks}
+    configs = {sc: SimConfig.from_params(section, source, shorts[sc]) for sc in scenarios}
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written
     claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")])
     for sc in scenarios:
-        short = task_by_scenario(sc).short
+        short = shorts[sc]
         cfg = configs[sc]
         try:
             n_train = counts["train_samples"][short]

@@ -21,8 +21,8 @@ from pipeline.data.maps import load_scenario_map
 from pipeline.errors import clean_errors
 from pipeline.params import check_data_section, get, load_params
 from pipeline.progress import progress_bar
-from pipeline.report.tracks import tracks_figure
-from pipeline.tasks import check_scenarios, task_by_scenario
+from pipeline.report.tracks import figure_title, tracks_figure
+from pipeline.tasks import Stream, stream_entry
 
 OUT_DIR = Path("reports/tracks")
 
@@ -38,15 +38,16 @@ def main(
     source = str(params)
     check_data_section(p, source)
     raw_root, maps_dir = Path(get(p, "data.raw_root", source)), Path(get(p, "data.maps_dir", source))
-    scenarios = [scenario] if scenario else check_scenarios(get(p, "scenarios", source), source)
-    for sc in scenarios:
-        task_by_scenario(sc)
+    stream = Stream.from_params(p, source)
+    scenarios = [scenario] if scenario else list(stream.scenarios)
+    tasks = {sc: stream_entry(p, sc, source) for sc in scenarios}  # a scenario outside the stream: named
+    titles = {sc: figure_title(sc, stream) for sc in tasks}
     console = Console()
     with progress_bar(console=console, transient=True) as progress:
         bar = progress.add_task("track figures", total=len(scenarios))
         for sc in scenarios:
             df = read_tracks(raw_root / "train" / f"{sc}_train.csv")
-            stats = tracks_figure(df, load_scenario_map(maps_dir, sc), sc, out_dir / f"{sc}.png")
+            stats = tracks_figure(df, load_scenario_map(maps_dir, sc), sc, out_dir / f"{sc}.png", titles[sc])
             console.print(
                 f"{sc}: overlap {100 * stats['overlap_share']:.2f} %, yaw-change p99 {stats['yaw_change_p99']:.1f} "
                 f"deg/s/frame, lanelets used {100 * stats['lanelet_coverage']:.0f} %",

@@ -1,6 +1,6 @@
-"""Stage ``train``: one run of (method, seed, buffer size) over the task stream T1..T8.
+"""Stage ``train``: one run of (method, seed, buffer size) over the task stream (params ``stream``).
 
-Reads params ``data.samples_dir``, ``model`` and ``train``; writes the run directory described
+Reads params ``stream``, ``groups``, ``data.samples_dir``, ``model``, ``train`` and ``methods.<method>``; writes the run directory described
 in :mod:`pipeline.train.run` (default ``<train.runs_dir>/<method>/bs<buffer>/seed<seed>/``). Re-running
 the same command on a killed run resumes from its last checkpoint.
 """
@@ -31,15 +31,15 @@ from pipeline.train.run import (
     check_method,
     load_stream,
 )
-from pipeline.tasks import TASKS
+from pipeline.tasks import Stream
 
 
-def _snapshot_rows(params: dict[str, Any], source: str) -> tuple[int, ...]:
+def _snapshot_rows(params: dict[str, Any], source: str, n_tasks: int) -> tuple[int, ...]:
     """``train.snapshots``: the rows (1-based task counts) after which the model's weights are kept."""
     rows = params.get("train", {}).get("snapshots", [])
-    if not isinstance(rows, list) or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= len(TASKS)
+    if not isinstance(rows, list) or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= n_tasks
                                              for k in rows):
-        raise ParamsError(f"{source}: train.snapshots must be a list of task counts in 1..{len(TASKS)}, got {rows!r}")
+        raise ParamsError(f"{source}: train.snapshots must be a list of task counts in 1..{n_tasks}, got {rows!r}")
     return tuple(rows)
 
 
@@ -50,7 +50,7 @@ def main(
     seed: int = typer.Option(..., "--seed", min=0, help="Seed of model initialisation, task order and replay draws."),
     buffer_size: int = typer.Option(..., "--buffer-size", min=0, help="Total memory of the method (ignored by vanilla/joint)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run directory (default: <train.runs_dir>/<method>/bs<buffer>/seed<seed>)."),
-    tasks: Optional[int] = typer.Option(None, "--tasks", help=f"Run only the first N tasks (default: all {len(TASKS)})."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", help="Run only the first N tasks (default: the whole stream)."),
     restart_stale: bool = typer.Option(
         False, "--restart-stale",
         help="Start over when the run directory's checkpoint is of another configuration (DVC reruns a changed stage so).",
@@ -66,7 +66,8 @@ def main(
     check_data_section(p, str(params))
     cfg = TrainConfig.from_params(p, method, source=str(params))  # checks train.device too
     model_cfg = ModelConfig.from_params(p, str(params))
-    stream = load_stream(Path(get(p, "data.samples_dir")), tasks if tasks is not None else len(TASKS))
+    task_stream = Stream.from_params(p, str(params))
+    stream = load_stream(Path(get(p, "data.samples_dir")), task_stream, tasks)
     in_channels = stream[0].train["raster"].shape[1]
     model_cfg.check_raster(*stream[0].train["raster"].shape[2:])
     out_dir = out if out is not None else run_dir(check_runs_dir(p, str(params)), method, buffer_size, seed)
@@ -76,12 +77,12 @@ def main(
         "data": {"samples_dir": str(get(p, "data.samples_dir"))},
         "model": {**model_cfg.as_dict(), "parameters": n_parameters},
     }
-    snapshots = _snapshot_rows(p, str(params))
+    snapshots = _snapshot_rows(p, str(params), len(task_stream))
 
     def run() -> Run:
         return Run(
             method, seed, buffer_size, stream, cfg, out_dir, lambda: HeatmapPredictor(model_cfg, in_channels),
-            params=used, snapshots=snapshots,
+            params=used, snapshots=snapshots, groups=task_stream.groups,
         )
 
     try:

@@ -20,7 +20,6 @@ from rich.text import Text
 
 from pipeline.sweep.engine import PIDFILE, Outcome
 from pipeline.sweep.stale import StageSpec
-from pipeline.tasks import TASKS
 
 
 def _read(path: Path) -> dict[str, Any] | None:
@@ -49,10 +48,11 @@ def run_wall_s(run_dir: Path) -> float | None:
     return None if seconds is None else sum(seconds)
 
 
-def task_reached(run_dir: Path) -> int:
-    """How many tasks of the stream the run's metrics.json has rows for (0: none yet)."""
-    rows = (_read(run_dir / "metrics.json") or {}).get("rows_done") or []
-    return max(rows) + 1 if rows else 0
+def task_reached(run_dir: Path) -> tuple[int, int | None]:
+    """(how many tasks of the stream the run's metrics.json has rows for (0: none yet), the stream's length)."""
+    data = _read(run_dir / "metrics.json") or {}
+    rows, tasks = data.get("rows_done") or [], data.get("tasks")
+    return (max(rows) + 1 if rows else 0), (len(tasks) if isinstance(tasks, list) else None)
 
 
 class SweepView:
@@ -154,7 +154,8 @@ class SweepView:
         for name, started in sorted(running.items(), key=lambda kv: kv[1]):
             run_dir = self.root / self.specs[name].run_dir
             info = _read(run_dir / PIDFILE) or {}
-            table.add_row(name, f"T{task_reached(run_dir)}/{len(TASKS)}", _duration(time.time() - started),
+            done, total = task_reached(run_dir)
+            table.add_row(name, f"T{done}/{total or '?'}", _duration(time.time() - started),
                           str(info.get("device", "")))
         if self._live is not None:
             self._live.update(Group(Text(head), table))

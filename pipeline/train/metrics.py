@@ -22,7 +22,6 @@ from torch import Tensor, nn
 from h2c.interface import Batch
 from pipeline.metric import Metric, declared, register_metric
 from pipeline.train.model import N_ENDPOINTS, decode_endpoints
-from pipeline.tasks import GROUPS, TASKS
 
 #: Lateral half-width of the INTERACTION miss box (m).
 MISS_LATERAL = 1.0
@@ -132,7 +131,7 @@ def evaluate(
 
 
 # -- continual result matrices ----------------------------------------------------------------------
-def empty_result_matrix(n_tasks: int = len(TASKS)) -> np.ndarray:
+def empty_result_matrix(n_tasks: int) -> np.ndarray:
     """A ``[n_tasks, n_tasks]`` float64 result matrix filled with NaN (to be filled on and below the diagonal)."""
     return np.full((n_tasks, n_tasks), np.nan)
 
@@ -162,7 +161,7 @@ def bwt(R: np.ndarray, n: int) -> float:
     return float(np.mean(R[n - 1, idx] - R[idx, idx]))
 
 
-def group_summary(R: Mapping[str, np.ndarray], groups: Mapping[str, int] = GROUPS) -> dict[str, dict[str, float]]:
+def group_summary(R: Mapping[str, np.ndarray], groups: Mapping[str, int]) -> dict[str, dict[str, float]]:
     """``{group: {<key>_avg, <key>_bwt, ...}}`` for each group (a prefix of ``groups[g]`` tasks) and each declared
     metric whose matrix ``R`` holds (``R``: matrix name -> result matrix): ``scale`` x AVG and x BWT, in the
     metric's unit (FDE in m; MR in percent, as the paper's tables). Groups longer than the matrices are an

@@ -19,7 +19,7 @@ report the buffer composition; learners never decode them and never see a task i
 ``end_task`` receives the task's training data, not its index).
 
 Joint (``method="joint"``) is a run mode: for each group size N (the groups of
-``pipeline.tasks.GROUPS`` that fit in the stream, plus the full stream), a fresh Vanilla
+run's groups (params ``groups``) that fit in the stream, plus the full stream), a fresh Vanilla
 learner (same seeded initialisation) makes one pass over the shuffled union of tasks 1..N's
 training sets and is evaluated on their N test sets; only row N of the matrices is filled
 (other rows are ``null`` in metrics.json), and Joint's BWT is ``null`` (it has no diagonal).
@@ -76,7 +76,7 @@ from pipeline.train.model import resolve_device, task_loss
 from pipeline.params import ParamsError, check_keys, get, number
 from pipeline.progress import progress_bar
 from pipeline.runenv import pinned_settings
-from pipeline.tasks import GROUPS, TASKS, Task
+from pipeline.tasks import PAPER_STREAM, Stream, Task
 
 #: Sample-id stride per task (train row r of task i: ``i * ID_STRIDE + r``).
 ID_STRIDE = 10_000_000
@@ -203,7 +203,7 @@ def with_sample_ids(tensors: Batch, task_index: int, offset: int = 0) -> Batch:
     """``tensors`` with ``sample_id`` = ``task_index * ID_STRIDE + offset + row``."""
     n = batch_size(tensors)
     if n > TEST_OFFSET:
-        raise InputError(f"task {TASKS[task_index].short}: {n} samples exceed the id range of a task")
+        raise InputError(f"task T{task_index + 1}: {n} samples exceed the id range of a task")
     ids = task_index * ID_STRIDE + offset + torch.arange(n, dtype=torch.long)
     return {**tensors, "sample_id": ids}
 
@@ -213,13 +213,14 @@ def task_of(sample_ids: Tensor) -> Tensor:
     return sample_ids // ID_STRIDE
 
 
-def load_stream(samples_dir: Path, n_tasks: int) -> list[TaskData]:
-    """Tasks T1..T``n_tasks``: ``<samples_dir>/{train,val}/<SCENARIO>.parquet``."""
-    if not 1 <= n_tasks <= len(TASKS):
-        raise ValueError(f"number of tasks must be in 1..{len(TASKS)}, got {n_tasks}")
+def load_stream(samples_dir: Path, tasks: Stream, n_tasks: int | None = None) -> list[TaskData]:
+    """Tasks T1..T``n_tasks`` (default: all) of ``tasks``: ``<samples_dir>/{train,val}/<SCENARIO>.parquet``."""
+    n_tasks = len(tasks) if n_tasks is None else n_tasks
+    if not 1 <= n_tasks <= len(tasks):
+        raise ValueError(f"number of tasks must be in 1..{len(tasks)}, got {n_tasks}")
     stream = []
     first = None  # (path, shapes) of the first file: every task's samples must have the same shapes
-    for task in TASKS[:n_tasks]:
+    for task in tasks.tasks[:n_tasks]:
         splits, sources = {}, []
         for split in ("train", "val"):
             path = Path(samples_dir) / split / f"{task.scenario}.parquet"
@@ -272,12 +273,12 @@ class _Unit:
     label: str  # "T3 LN" (a task) or "T1-T5" (Joint's group)
 
 
-def _units(method: str, seed: int, n_tasks: int) -> list[_Unit]:
+def _units(method: str, seed: int, stream: list[TaskData], groups: dict[str, int]) -> list[_Unit]:
+    n_tasks = len(stream)
     if not get_method(method).joint:
-        return [
-            _Unit(i, (i,), derive_seed(seed, _SHUFFLE, i), False, f"T{i + 1} {TASKS[i].short}") for i in range(n_tasks)
-        ]
-    sizes = sorted({n for n in GROUPS.values() if n <= n_tasks} | {n_tasks})
+        return [_Unit(i, (i,), derive_seed(seed, _SHUFFLE, i), False, f"T{i + 1} {stream[i].task.short}")
+                for i in range(n_tasks)]
+    sizes = sorted({n for n in groups.values() if n <= n_tasks} | {n_tasks})
     return [_Unit(n - 1, tuple(range(n)), derive_seed(seed, _JOINT, n), True, f"T1-T{n}") for n in sizes]
 
 
@@ -378,7 +379,8 @@ class Run:
     ``model_factory`` builds the (untrained) predictor on the CPU; it is called after torch's
     global RNG has been seeded from ``seed``. ``params`` is recorded in run.json and, with the
     rest of the configuration, identifies the run: resuming from a checkpoint written with a
-    different configuration is an error.
+    different configuration is an error. ``groups`` (params ``groups``; default: the paper's I-IV)
+    are the prefixes summarised in metrics.json (and Joint's training sets).
     """
 
     def __init__(
@@ -395,6 +397,7 @@ class Run:
         params: dict[str, Any] | None = None,
         progress: bool = True,
         snapshots: tuple[int, ...] = (),
+        groups: dict[str, int] | None = None,
     ) -> None:
         check_method(method, buffer_size)
         if not stream:
@@ -405,17 +408,19 @@ class Run:
         self.params = params or {}
         self.show_progress = progress
         self.snapshots = frozenset(snapshots)
+        self.groups = dict(groups if groups is not None else PAPER_STREAM.groups)
         self.device = check_device(cfg.device)
         #: result matrix name in metrics.json -> metric key of :func:`pipeline.train.metrics.evaluate`
         self.matrices = {m.matrix: m.key for m in declared()}
         self.n = len(stream)
-        self.units = _units(method, seed, self.n)
+        self.units = _units(method, seed, stream, self.groups)
         self.identity = {
             "method": method,
             "seed": seed,
             "buffer_size": buffer_size,
             "train": asdict(cfg),
             "params": self.params,
+            "groups": self.groups,
             # what the run reads, per task: each sample file's producing params hash, size and content digest
             "data": [[dict(src) for src in t.sources] for t in stream],
         }
@@ -638,7 +643,7 @@ class Run:
     def _write_outputs(self, done: int, env: dict[str, Any]) -> dict[str, Any]:
         shorts = [t.task.short for t in self.stream]
         rows = {u.row for u in self.units[:done]}
-        done_groups = {name: size for name, size in GROUPS.items() if size - 1 in rows}
+        done_groups = {name: size for name, size in self.groups.items() if size - 1 in rows}
         R = {name: m.numpy() for name, m in self.R.items()}
         groups = metrics.group_summary(R, done_groups) if done_groups else {}
         summary = {

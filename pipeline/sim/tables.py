@@ -1,0 +1,316 @@
+"""Route, pair and conflict tables of a road network: everything about the routes that does not change while the
+traffic runs, as flat numpy arrays for vectorised lookups (built once per network and config; train and val
+share them). The model: :mod:`pipeline.sim.simulate`."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.sim.routes import CUT_MAX, DS, RoadNetwork, Route, speed_cap
+from pipeline.sim.config import CONFLICT_CLUSTER_GAP, CONFLICT_DIST, CONVERGE_DIST, SHARED_TOL, SPAWN_REACH, SimConfig
+
+
+def route_tables(network: RoadNetwork, cfg: SimConfig) -> RouteTables:
+    """The flat route, shared-run and conflict-zone tables of ``network`` (built once per network
+    and config; :class:`TrafficSim` takes them ready-made so train and val share them)."""
+    return RouteTables(network.routes, network.yields, network.conflicts, network.ring, cfg)
+
+
+class RouteTables:
+    """Routes as flat arrays for vectorised lookups."""
+
+    def __init__(
+        self,
+        routes: list[Route],
+        yields: frozenset[tuple[int, int]],
+        conflicts: frozenset[tuple[int, int]],
+        ring: frozenset[int],
+        cfg: SimConfig,
+    ) -> None:
+        n = [len(r.xy) for r in routes]
+        self.offset = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        self.npts = np.array(n, dtype=np.int64)
+        self.length = np.array([r.length for r in routes])
+        self.x = np.concatenate([r.xy[:, 0] for r in routes])
+        self.y = np.concatenate([r.xy[:, 1] for r in routes])
+        self.heading = np.concatenate([r.heading for r in routes])
+        self.curv = np.concatenate([r.curvature for r in routes])
+        #: curvature of the driving line as sampled (1/m, unsmoothed): the offset path's velocity
+        self.line_curv = np.concatenate([np.gradient(r.heading) / DS if len(r.heading) > 1 else np.zeros(len(r.heading)) for r in routes])
+        self.cut = np.concatenate([r.cut for r in routes])
+        self.cut_slope = np.concatenate([np.gradient(r.cut) / DS if len(r.cut) > 1 else np.zeros(len(r.cut)) for r in routes])
+        self.env = np.concatenate([speed_cap(r, cfg.max_lateral_accel, cfg.comfortable_decel) for r in routes])
+        self.limit = np.concatenate([r.speed_limit for r in routes])
+        nstop = max([len(r.stop_s) for r in routes] + [1])
+        self.stops = np.full((len(routes), nstop + 1), np.inf)
+        for i, r in enumerate(routes):
+            self.stops[i, : len(r.stop_s)] = r.stop_s
+        pair = _pair_tables(routes, yields)
+        self.spawn_lo, self.spawn_hi = _spawn_tables(routes)
+        zone, self.cluster_start, self.cluster_end, self.cluster_ring = _conflict_tables(
+            routes, pair, yields, conflicts, ring, cfg.merge_zone
+        )
+        # Per zone z: [R, R] arrays (see _conflict_tables), and the route pairs with any zone.
+        self.zone = [{name: np.ascontiguousarray(arr[:, :, z]) for name, arr in zone.items()} for z in range(zone["a0"].shape[2])]
+        self.has_zone = np.isfinite(zone["a0"]).any(axis=2)
+        #: [R, R] first cluster entry (m) on route b (column) of its zones with route a (row)
+        self.zone_first_b = zone["eb"].min(axis=2)
+        # Per run k: [K] lists of [R, R] arrays (contiguous, for cheap gathers).
+        self.off, self.b0, self.b1, self.prio = (
+            [np.ascontiguousarray(pair[name][:, :, k]) for k in range(pair["b0"].shape[2])]
+            for name in ("off", "b0", "b1", "prio")
+        )
+        # Per route pair, over its runs: bounds used to discard pairs that cannot interact.
+        valid = np.isfinite(pair["b0"])
+        self.has_run = valid.any(axis=2)  # [R, R]: the routes share lanelets
+        self.b0_min = pair["b0"].min(axis=2)
+        self.b0_max = np.where(valid, pair["b0"], -np.inf).max(axis=2)
+        self.b1_max = pair["b1"].max(axis=2)
+        self.off_min = np.where(valid, pair["off"], np.inf).min(axis=2)
+        self.off_max = np.where(valid, pair["off"], -np.inf).max(axis=2)
+        self.yields_any = (valid & (pair["prio"] < 0)).any(axis=2)
+
+    def index(self, route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat sample index (left neighbour) and interpolation weight of positions ``s`` (m)."""
+        f = np.clip(s, 0.0, None) / DS
+        i = np.minimum(f.astype(np.int64), self.npts[route] - 2)
+        return self.offset[route] + i, np.clip(f - i, 0.0, 1.0)
+
+    def lerp(self, arr: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return arr[idx] * (1.0 - w) + arr[idx + 1] * w
+
+
+def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dict[str, np.ndarray]:
+    """Shared runs of every route pair, as [R, R, K] arrays (padded with b0 = +inf).
+
+    For follower route a and other route b, run k covers positions ``b0 .. b1`` (m) on b (the
+    shared lanelets) and maps a position ``s_b`` to ``s_b + off`` on a. ``prio`` is +1 where a
+    reaches the run from a right-of-way lanelet and b from a yielding one (a ignores b's vehicles
+    not yet on the run), -1 in the opposite case (a yields to b's vehicles about to enter the run),
+    0 where the map says nothing (vehicles are ordered by their distance to the run).
+    """
+    ranges = [sorted(r.lanelet_ranges, key=lambda x: (x[1], x[2])) for r in routes]
+    by_id = [{lid: (a, b) for lid, a, b in rr} for rr in ranges]
+
+    approach: dict[tuple[int, float], set[int]] = {}
+
+    def before(ia: int, s0: float) -> set[int]:
+        """Lanelets of route ia that end where position s0 begins (its approach)."""
+        key = (ia, s0)
+        if key not in approach:
+            approach[key] = {lid for lid, a, b in ranges[ia] if abs(b - s0) < 1.0 and a < s0 - 1e-6}
+        return approach[key]
+
+    runs: dict[tuple[int, int], list[list[float]]] = {}
+    keys = [set(rb) for rb in by_id]
+    for ia, ra in enumerate(by_id):
+        for ib, rb in enumerate(by_id):
+            common = keys[ia] & keys[ib]
+            if not common:
+                runs[ia, ib] = []
+                continue
+            shared = sorted((ra[lid][0], ra[lid][1], rb[lid][0], rb[lid][1]) for lid in common)
+            out: list[list[float]] = []
+            for a0, a1, b0, b1 in shared:
+                off = a0 - b0
+                if out and abs(out[-1][0] - off) < 1.0 and b0 <= out[-1][2] + 1.0:
+                    out[-1][2] = max(out[-1][2], b1)
+                else:
+                    out.append([off, b0, b1, a0])
+            for run in out:
+                prio = 0.0
+                if yields:
+                    pa, pb = before(ia, run[3]), before(ib, run[1])
+                    a_yields = any((x, y) in yields for x in pa for y in pb)
+                    b_yields = any((y, x) in yields for x in pa for y in pb)
+                    prio = float(b_yields and not a_yields) - float(a_yields and not b_yields)
+                run.append(prio)
+            runs[ia, ib] = out
+    # Routes that share no lanelet but whose driving lines converge (overlapping lanelets of an
+    # intersection, e.g. a turn ending alongside a straight lane): the converged stretch counts
+    # as a shared run without priority.
+    trees = [cKDTree(r.xy) for r in routes]
+    for ia, ra_ in enumerate(routes):
+        for ib, rb_ in enumerate(routes):
+            if ia != ib:  # after a diverge, b's vehicles stay relevant while the lines are close
+                for run in runs[ia, ib]:
+                    j1 = int(np.ceil(run[2] / DS))
+                    if j1 < len(rb_.xy) - 1:
+                        d, _ = trees[ia].query(rb_.xy[j1:], distance_upper_bound=CONVERGE_DIST)
+                        far = ~np.isfinite(d)
+                        run[2] = max(run[2], (j1 + (int(np.argmax(far)) if far.any() else len(d))) * DS)
+            if ia == ib or runs[ia, ib]:
+                continue
+            d, jb = trees[ib].query(ra_.xy, distance_upper_bound=CONVERGE_DIST)
+            close = np.isfinite(d)
+            if not close.any():
+                continue
+            jb = np.where(close, jb, 0)
+            dpsi = np.abs(np.angle(np.exp(1j * (ra_.heading - rb_.heading[jb]))))
+            close &= dpsi < np.pi / 4
+            if not close.any():
+                continue
+            i0 = int(np.argmax(close))
+            i1 = i0 + int(np.argmin(close[i0:])) if not close[i0:].all() else len(close)
+            sa0, sb0, sb1 = i0 * DS, jb[i0] * DS, jb[i1 - 1] * DS
+            runs[ia, ib] = [[sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0]]
+    k = max([len(v) for v in runs.values()] + [1])
+    nr = len(routes)
+    tab = {
+        "off": np.zeros((nr, nr, k)),
+        "b0": np.full((nr, nr, k), np.inf),
+        "b1": np.full((nr, nr, k), -np.inf),
+        "prio": np.zeros((nr, nr, k)),
+    }
+    for (ia, ib), lst in runs.items():
+        for j, (o, lo, hi, _, prio) in enumerate(lst):
+            tab["off"][ia, ib, j], tab["b0"][ia, ib, j], tab["b1"][ia, ib, j] = o, lo, hi
+            tab["prio"][ia, ib, j] = prio
+    return tab
+
+
+def _spawn_tables(routes: list[Route]) -> tuple[np.ndarray, np.ndarray]:
+    """[R, R] arc-length ranges (m) on route b (column) whose driving line passes within
+    :data:`SPAWN_REACH` of route a's (row) start point (+inf, -inf where none; none for a = b,
+    whose vehicles the arrival's gap check handles)."""
+    nr = len(routes)
+    lo, hi = np.full((nr, nr), np.inf), np.full((nr, nr), -np.inf)
+    starts = np.array([r.xy[0] for r in routes])
+    for ib, rb in enumerate(routes):
+        for ia, near in enumerate(cKDTree(rb.xy).query_ball_point(starts, SPAWN_REACH)):
+            if near and ia != ib:
+                lo[ia, ib], hi[ia, ib] = min(near) * DS, max(near) * DS
+    return lo, hi
+
+
+def _intervals(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs ``[i0, i1)`` of True in a 1-D bool array."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def _lanelet_per_sample(route: Route) -> np.ndarray:
+    """Lanelet id of every driving-line sample of ``route`` (the first range holding its arc length)."""
+    s = np.arange(len(route.xy)) * DS
+    out = np.full(len(s), route.lanelets[-1], dtype=np.int64)
+    for lid, a, b in reversed(route.lanelet_ranges):
+        out[(s >= a - 1e-6) & (s <= b + 1e-6)] = lid
+    return out
+
+
+def _conflict_tables(
+    routes: list[Route],
+    pair: dict[str, np.ndarray],
+    yields: frozenset[tuple[int, int]],
+    conflicts: frozenset[tuple[int, int]],
+    ring: frozenset[int],
+    merge_zone: float,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Conflict zones of every route pair, as [R, R, Z] arrays (padded with a0 = +inf).
+
+    A zone of follower route a and other route b is a stretch where the two driving lines come
+    within :data:`CONFLICT_DIST` (plus both lines' curve-cutting offsets there) of each other on lanelets that the routing graph reports as
+    conflicting (``conflicts``: crossing or merging inside an intersection or roundabout), where both are
+    not inside the same shared run, nor ``merge_zone`` m before one that begins on a roundabout ring
+    (entries into the circulating stream are followed, not negotiated; other merges are negotiated). ``a0 .. a1`` and ``b0 .. b1`` are the zone on a and on b (m); ``ea`` / ``eb``
+    the entry of the zone's cluster on a / b (zones closer than :data:`CONFLICT_CLUSTER_GAP` are
+    entered as one, so a vehicle never stops between them); ``prio`` is -1 where the map makes a
+    yield to b (``right_of_way``: a route through a yield lanelet of a right-of-way lanelet of b),
+    +1 in the opposite case; without such elements, a route on a roundabout ring (``ring``) at the
+    zone has priority over one that is not; 0 otherwise (first to arrive).
+    """
+    nr = len(routes)
+    trees = [cKDTree(r.xy) for r in routes]
+    lanelets = [set(r.lanelets) for r in routes]
+    sample_ll = [_lanelet_per_sample(r) for r in routes]
+    conflict_arr = np.array(sorted(conflicts), dtype=np.int64).reshape(-1, 2)
+    conflict_keys = np.unique(conflict_arr[:, 0] * (1 << 32) + conflict_arr[:, 1])
+
+    def conflicting(la: np.ndarray, lb: np.ndarray) -> np.ndarray:
+        """Element-wise: lanelets ``la[k]`` and ``lb[k]`` conflict in the routing graph."""
+        return np.isin(la * (1 << 32) + lb, conflict_keys)
+
+    def excluded(ia: int, ib: int, jb: np.ndarray) -> np.ndarray:
+        """Samples of route ia on a lanelet that route ib also drives, or (with their nearest sample
+        ``jb`` on route ib) both within ``merge_zone`` m before a shared run that begins on a
+        roundabout ring (an entry into the circulating stream: followed, not negotiated)."""
+        sa = np.arange(len(routes[ia].xy)) * DS
+        sb = jb * DS
+        out = sample_ll[ia] == sample_ll[ib][jb]
+        for k in range(pair["b0"].shape[2]):
+            b0 = pair["b0"][ia, ib, k]
+            if np.isfinite(b0):
+                b1, off = pair["b1"][ia, ib, k], pair["off"][ia, ib, k]
+                # The same place of a shared run (not a crossing with a later part of the other route).
+                out |= (sb >= b0 - SHARED_TOL) & (sb <= b1 + SHARED_TOL) & (np.abs(sa - (sb + off)) < SHARED_TOL)
+                a0 = b0 + off
+                first = int(sample_ll[ib][min(int(round(b0 / DS)), len(sample_ll[ib]) - 1)])
+                if first in ring:
+                    out |= (sa >= a0 - merge_zone) & (sa <= a0) & (sb >= b0 - merge_zone) & (sb <= b0)
+        return out
+
+    # Only pairs with a conflicting lanelet pair can have a zone.
+    conflict_of: dict[int, set[int]] = {}
+    for x, y in conflicts:
+        conflict_of.setdefault(x, set()).add(y)
+    reach_set = [set().union(*(conflict_of.get(lid, set()) for lid in lanelets[ia])) for ia in range(nr)]
+    zones: dict[tuple[int, int], list[list[float]]] = {}
+    for ia in range(nr):
+        for ib in range(ia + 1, nr):
+            if reach_set[ia].isdisjoint(lanelets[ib]):
+                continue
+            reach = CONFLICT_DIST + 2.0 * CUT_MAX
+            d, jb = trees[ib].query(routes[ia].xy, distance_upper_bound=reach)
+            jb = np.minimum(jb, len(routes[ib].xy) - 1)
+            close_a = d < CONFLICT_DIST + np.abs(routes[ia].cut) + np.abs(routes[ib].cut[jb])
+            close_a &= ~excluded(ia, ib, jb) & conflicting(sample_ll[ia], sample_ll[ib][jb])
+            if not close_a.any():
+                continue
+            d2, ja = trees[ia].query(routes[ib].xy, distance_upper_bound=reach)
+            ja = np.minimum(ja, len(routes[ia].xy) - 1)
+            close_b = d2 < CONFLICT_DIST + np.abs(routes[ib].cut) + np.abs(routes[ia].cut[ja])
+            close_b &= ~excluded(ib, ia, ja) & conflicting(sample_ll[ib], sample_ll[ia][ja])
+            iv_b = _intervals(close_b)
+            a_yields = any((x, y) in yields for x in lanelets[ia] for y in lanelets[ib])
+            b_yields = any((y, x) in yields for x in lanelets[ia] for y in lanelets[ib])
+            map_prio = float(b_yields and not a_yields) - float(a_yields and not b_yields)
+            for i0, i1 in _intervals(close_a):
+                i = i0 + int(np.argmin(d[i0:i1]))
+                j = int(jb[i])
+                prio = map_prio
+                if prio == 0:
+                    prio = float(int(sample_ll[ia][i]) in ring) - float(int(sample_ll[ib][j]) in ring)
+                match = [(j0, j1) for j0, j1 in iv_b if j0 <= j < j1]
+                if not match:
+                    continue
+                j0, j1 = match[0]
+                a0, a1, b0, b1 = i0 * DS, (i1 - 1) * DS, j0 * DS, (j1 - 1) * DS
+                zones.setdefault((ia, ib), []).append([a0, a1, b0, b1, prio])
+                zones.setdefault((ib, ia), []).append([b0, b1, a0, a1, -prio])
+    # Clusters per route over all its zones: [start, end] (m), and each zone's cluster entry.
+    entry: dict[tuple[int, float], float] = {}
+    clusters: list[list[list[float]]] = []
+    for ia in range(nr):
+        iv = sorted({(z[0], z[1]) for (x, _), lst in zones.items() if x == ia for z in lst})
+        mine: list[list[float]] = []
+        for a0, a1 in iv:
+            if not mine or a0 > mine[-1][1] + CONFLICT_CLUSTER_GAP:
+                mine.append([a0, a1])
+            mine[-1][1] = max(mine[-1][1], a1)
+            entry[ia, a0] = mine[-1][0]
+        clusters.append(mine)
+    nc = max([len(c) for c in clusters] + [1])
+    cluster_start, cluster_end = np.full((nr, nc), np.inf), np.full((nr, nc), np.inf)
+    cluster_ring = np.zeros((nr, nc), dtype=bool)  # the cluster begins on a roundabout ring (no box rule)
+    for ia, mine in enumerate(clusters):
+        for c, (a0, a1) in enumerate(mine):
+            cluster_start[ia, c], cluster_end[ia, c] = a0, a1
+            cluster_ring[ia, c] = int(sample_ll[ia][min(int(round(a0 / DS)), len(sample_ll[ia]) - 1)]) in ring
+    k = max([len(v) for v in zones.values()] + [1])
+    tab = {name: np.full((nr, nr, k), np.inf) for name in ("a0", "a1", "b0", "b1", "ea", "eb")}
+    tab["prio"] = np.zeros((nr, nr, k))
+    for (ia, ib), lst in zones.items():
+        for z, (a0, a1, b0, b1, prio) in enumerate(lst):
+            tab["a0"][ia, ib, z], tab["a1"][ia, ib, z], tab["b0"][ia, ib, z], tab["b1"][ia, ib, z] = a0, a1, b0, b1
+            tab["ea"][ia, ib, z], tab["eb"][ia, ib, z], tab["prio"][ia, ib, z] = entry[ia, a0], entry[ib, b0], prio
+    return tab, cluster_start, cluster_end, cluster_ring

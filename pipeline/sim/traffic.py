@@ -1,0 +1,458 @@
+"""The traffic step: vehicle state, leader choice, the conflict-zone grant, IDM and arrivals of
+:class:`TrafficSim` (many independent worlds in one set of arrays). The model: :mod:`pipeline.sim.simulate`."""
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.sim.routes import RoadNetwork
+from pipeline.sim.config import (
+    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, DT, QUEUE_GAP, SPAWN_RETRY_S,
+    STOP_LINE_GAP, SimConfig,
+)
+from pipeline.sim.tables import RouteTables, route_tables
+
+
+class _Group:
+    """A set of vehicles (or would-be vehicles) for the pairwise interaction: world index (sorted
+    ascending for candidate sets), position s (m), route, length (m), speed (m/s), yielding-wait flag."""
+
+    __slots__ = ("w", "s", "r", "L", "v", "wait", "zone_stop")
+
+    def __init__(self, w, s, r, L, v, wait=None, zone_stop=None) -> None:
+        self.w, self.s, self.r, self.L, self.v = w, s, r, L, v
+        self.wait = np.zeros(len(s), dtype=bool) if wait is None else wait
+        #: where on its route (m) a vehicle waiting before a conflict cluster stops (+inf: not waiting)
+        self.zone_stop = np.full(len(s), np.inf) if zone_stop is None else zone_stop
+
+
+def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np.ndarray, np.ndarray]:
+    """All (follower, candidate) index pairs in the same world; ``cw`` sorted ascending.
+
+    Pairs come out sorted by follower, then candidate (candidate order = slot order)."""
+    ws = np.arange(n_worlds)
+    start = np.searchsorted(cw, ws, "left")
+    cnt = (np.searchsorted(cw, ws, "right") - start)[fw]
+    ii = np.repeat(np.arange(len(fw)), cnt)
+    jj = np.arange(len(ii)) + np.repeat(start[fw] - (np.cumsum(cnt) - cnt), cnt)
+    return ii, jj
+
+
+class TrafficSim:
+    """Continuous simulation of ``n_worlds`` independent replicas ("worlds") of one road network.
+
+    All worlds share one set of flat slot arrays (slot = world * capacity + k, ``capacity =
+    cfg.max_vehicles``), so the per-step numpy overhead is paid once for all of them; vehicles
+    only ever interact with vehicles of their own world. The step has no Python loop over
+    vehicles or worlds.
+    """
+
+    def __init__(
+        self,
+        network: RoadNetwork,
+        cfg: SimConfig,
+        rng: np.random.Generator,
+        n_worlds: int = 1,
+        tables: RouteTables | None = None,
+    ) -> None:
+        if not network.routes:
+            raise ValueError("road network has no routes")
+        if n_worlds < 1:
+            raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
+        self.cfg, self.rng = cfg, rng
+        self.routes = network.routes
+        self.tab = tables if tables is not None else route_tables(network, cfg)
+        entries = sorted({r.entry for r in network.routes})
+        per_entry = [[i for i, r in enumerate(network.routes) if r.entry == e] for e in entries]
+        self.entry_nroutes = np.array([len(p) for p in per_entry], dtype=np.int64)
+        self.entry_routes = np.zeros((len(entries), int(self.entry_nroutes.max())), dtype=np.int64)
+        for e, p in enumerate(per_entry):
+            self.entry_routes[e, : len(p)] = p
+        self.n_worlds, self.cap = int(n_worlds), int(cfg.max_vehicles)
+        self.time = 0.0
+        self.next_arrival = rng.exponential(1.0 / cfg.arrival_rate, (self.n_worlds, len(entries)))
+        self.pending_route = np.full((self.n_worlds, len(entries)), -1, dtype=np.int64)
+        c = self.n_worlds * self.cap
+        self.active = np.zeros(c, dtype=bool)
+        self.waiting = np.zeros(c, dtype=bool)  # yielding (waiting for a priority vehicle) in the last step
+        # Waiting before a conflict cluster in the last step: where on its route (m) it stops, else +inf.
+        self.zone_stop = np.full(c, np.inf)
+        self.vid = np.zeros(c, dtype=np.int64)
+        self.route = np.zeros(c, dtype=np.int64)
+        self.s = np.zeros(c)
+        self.v = np.zeros(c)
+        self.next_stop = np.zeros(c, dtype=np.int64)
+        self.stop_timer = np.zeros(c)
+        # Conflict negotiation: next cluster (index on the route, -1 none) and the latched arrival
+        # time there (s, +inf until latched).
+        self.arrive_c = np.full(c, -1, dtype=np.int64)
+        self.arrive_t = np.full(c, np.inf)
+        # Per-vehicle constants: desired speed factor, IDM a, T, s0, size, lateral sinusoids.
+        self.v0f, self.a, self.T, self.s0 = (np.ones(c) for _ in range(4))
+        self.length, self.width = np.ones(c), np.ones(c)
+        self.lat_amp = np.zeros((c, 2))
+        self.cut_share = np.zeros(c)  # share (0..1) of the route's curve-cutting offset the driver takes
+        self.lat_k = np.ones((c, 2))
+        self.lat_ph = np.zeros((c, 2))
+        self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
+
+    def _active_group(self) -> tuple[np.ndarray, _Group]:
+        idx = np.flatnonzero(self.active)
+        return idx, _Group(idx // self.cap, self.s[idx], self.route[idx], self.length[idx], self.v[idx], self.waiting[idx], self.zone_stop[idx])
+
+    # ---------------------------------------------------------------- interaction
+    def _interact(self, f: _Group, c: _Group) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
+
+        Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
+        leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
+        is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
+        the follower is yielding. A follower never leads itself (strictly ahead).
+        """
+        t, cfg = self.tab, self.cfg
+        n = len(f.s)
+        gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
+        if n and len(c.s):
+            ii, jj = _same_world_pairs(f.w, c.w, self.n_worlds)
+            ra, rb = f.r[ii], c.r[jj]
+            sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
+            # Cheap bounds over the pair's runs first: most pairs cannot interact.
+            b0_min = t.b0_min[ra, rb]
+            lead = (sj + t.off_max[ra, rb] - si > 1e-6) & (sj + t.off_min[ra, rb] - si < cfg.lookahead)
+            lead &= (sj - hj <= t.b1_max[ra, rb]) & (sj >= b0_min - cfg.merge_zone)
+            yld = t.yields_any[ra, rb] & (sj - hj < t.b0_max[ra, rb] + 1.0) & (b0_min - sj < cfg.lookahead)
+            keep = np.flatnonzero(lead | yld)
+            ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
+            vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
+            d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
+            zfb = t.zone_first_b[ra, rb]
+            c_stop = c.zone_stop[jj]
+            for off_k, b0_k, b1_k, prio_k in zip(t.off, t.b0, t.b1, t.prio):
+                off, b0, b1, prio = off_k[ra, rb], b0_k[ra, rb], b1_k[ra, rb], prio_k[ra, rb]
+                ahead = sj + off - si
+                a0 = b0 + off
+                on_run = sj >= b0
+                # Virtual leaders: a vehicle about to reach the shared run is projected onto the
+                # follower's route by its distance to the run while both are within merge_zone of
+                # it. A priority follower ignores a yielding vehicle only while that one waits.
+                near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
+                near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
+                # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
+                # one not yet at that zone's cluster is not a virtual leader.
+                near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
+                ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
+                d_all = np.minimum(d_all, np.where(ok & (on_run | near), ahead, np.inf))
+                # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
+                real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
+                d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
+                # Yielding: wait before the run while a priority vehicle will reach it within
+                # accept_gap or is entering it; one that can no longer stop before the run with
+                # max_decel goes on.
+                eta = (b0 - sj) / np.maximum(vj, 1.0)
+                wait_gap = a0 - si - hi - 1.0
+                conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
+                conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
+                d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
+            if f is c:
+                # Mutual leaders (two vehicles side by side, each projected just ahead of the other
+                # through different runs): only the one behind in the map follows, judged by the
+                # offset between the two along the sum of their headings (antisymmetric; ties: the
+                # larger slot index follows).
+                key, rev = ii * n + jj, jj * n + ii
+                pos = np.minimum(np.searchsorted(key, rev), len(key) - 1)
+                mutual = np.flatnonzero((key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos]))
+                if len(mutual):
+                    mi, mj = ii[mutual], jj[mutual]
+                    pi, wi = t.index(f.r[mi], f.s[mi])
+                    pj, wj_ = t.index(c.r[mj], c.s[mj])
+                    dx = t.lerp(t.x, pj, wj_) - t.lerp(t.x, pi, wi)
+                    dy = t.lerp(t.y, pj, wj_) - t.lerp(t.y, pi, wi)
+                    hi_, hj_ = t.lerp(t.heading, pi, wi), t.lerp(t.heading, pj, wj_)
+                    ahead_map = dx * (np.cos(hi_) + np.cos(hj_)) + dy * (np.sin(hi_) + np.sin(hj_))
+                    drop = mutual[(ahead_map < 0) | ((ahead_map == 0) & (mi < mj))]
+                    d_all[drop], d_hard[drop] = np.inf, np.inf
+            best = np.full(n, np.inf)
+            np.minimum.at(best, ii, d_all)
+            np.minimum.at(hard, ii, d_hard)
+            np.minimum.at(wait, ii, d_wait)
+            # The leader: the first candidate (slot order) at the smallest distance.
+            sel = np.flatnonzero(np.isfinite(d_all) & (d_all == best[ii]))
+            sel = sel[np.concatenate([[True], ii[sel][1:] != ii[sel][:-1]])] if len(sel) else sel
+            fi, cj = ii[sel], jj[sel]
+            gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
+            v_l[fi] = c.v[cj]
+        use_wait = wait < gap
+        return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
+
+    def _latch_arrivals(self, idx: np.ndarray) -> None:
+        """Update each active vehicle's next conflict cluster and its latched arrival time there.
+
+        The next cluster is the first one on the route whose stop point (``CONFLICT_MARGIN`` m
+        before its entry) is still ahead of the vehicle's front bumper. Once the front is within
+        :data:`APPROACH_DIST` of it, the vehicle's arrival time is fixed at ``now + distance /
+        max(v, CONFLICT_MIN_SPEED)`` (s) and kept until the vehicle passes the stop point: the
+        first-to-arrive order at a cluster never changes afterwards.
+        """
+        t = self.tab
+        r, s, v, L = self.route[idx], self.s[idx], self.v[idx], self.length[idx]
+        start = t.cluster_start[r]
+        ahead = np.isfinite(start) & (start - CONFLICT_MARGIN > (s + 0.5 * L)[:, None])
+        c = np.where(ahead.any(axis=1), np.argmax(ahead, axis=1), -1)
+        changed = c != self.arrive_c[idx]
+        self.arrive_c[idx] = c
+        self.arrive_t[idx] = np.where(changed, np.inf, self.arrive_t[idx])
+        dist = np.where(c >= 0, start[np.arange(len(c)), np.maximum(c, 0)], np.inf) - CONFLICT_MARGIN - (s + 0.5 * L)
+        latch = ~np.isfinite(self.arrive_t[idx]) & (dist < APPROACH_DIST)
+        eta = self.time + np.maximum(dist, 0.0) / np.maximum(v, CONFLICT_MIN_SPEED)
+        self.arrive_t[idx] = np.where(latch, eta, self.arrive_t[idx])
+
+    def _conflict_wait(self, idx: np.ndarray, g: _Group, gap: np.ndarray, v_l: np.ndarray) -> np.ndarray:
+        """Distance (m) from each active vehicle's front bumper to the stop point of its next
+        conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
+        bumper gap (m) and speed (m/s) of its leader.
+
+        The rule is a grant, recomputed every step:
+
+        * a vehicle **holds** every zone of a cluster from the cluster's stop point (its front
+          ``CONFLICT_MARGIN`` m before the entry) until its rear clears the zone (plus
+          ``CONFLICT_MARGIN``), and from the moment it can no longer stop before the cluster
+          braking at :data:`COMMIT_DECEL`; holders never wait (they clear the zone);
+        * a **claimant** (stop point within ``APPROACH_DIST``, not holding) may enter its next
+          cluster only if (1) no other vehicle holds one of the cluster's zones, (2) its exit has
+          room (its leader is faster than :data:`BOX_LEADER_SPEED` or leaves room for the car
+          beyond the cluster), (3) at zones where the map gives the other route the right of way
+          (``right_of_way`` elements, else the roundabout ring), no priority vehicle that is ready
+          to go (not queued behind a slow leader) would reach the zone within ``accept_gap`` s, and
+          (4) no claimant of a conflicting zone that precedes it is granted. Precedence among
+          claimants is first to arrive (latched by :meth:`_latch_arrivals`), ties to the smaller
+          vehicle id: a strict total order, so the greedy grant in that order is well defined and
+          the first claimant of every conflict group whose exit has room always goes;
+        * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place.
+
+        A queued car (exit blocked) waits before the cluster, never inside it, so queues never
+        reach into an intersection and cannot close a cycle through it.
+        """
+        t, cfg = self.tab, self.cfg
+        n = len(g.s)
+        wait = np.full(n, np.inf)
+        if not n or not t.zone:
+            return wait
+        c = self.arrive_c[idx]
+        has = c >= 0
+        front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
+        entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
+        exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], 0.0)
+        to_stop = entry - CONFLICT_MARGIN - front
+        committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
+        claimant = has & ~committed & (to_stop < APPROACH_DIST)
+        queued = (gap < self.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
+        room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
+        ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
+        box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
+        ii, jj = _same_world_pairs(g.w, g.w, self.n_worlds)
+        keep = np.flatnonzero(t.has_zone[g.r[ii], g.r[jj]] & (ii != jj) & claimant[ii])
+        ii, jj = ii[keep], jj[keep]
+        ra, rb = g.r[ii], g.r[jj]
+        entry_i, entry_j = entry[ii], entry[jj]
+        fj, rj, vj = front[jj], rear[jj], g.v[jj]
+        blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
+        contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
+        for z in t.zone:
+            ea = z["ea"][ra, rb]
+            mine = np.isfinite(ea) & (ea == entry_i)
+            if not mine.any():
+                continue
+            b0, b1, eb, prio = z["b0"][ra, rb], z["b1"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
+            holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
+            eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
+            priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj]
+            blocked |= holds | priority
+            contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
+        free = claimant & box_ok
+        np.logical_and.at(free, ii, ~blocked)
+        # Greedy grant in precedence order, in parallel rounds: a free claimant is granted once every
+        # contender that precedes it is decided and none of those is granted.
+        sel = np.flatnonzero(contend & free[jj])
+        ci, cj = ii[sel], jj[sel]
+        ti, tj = self.arrive_t[idx[ci]], self.arrive_t[idx[cj]]
+        first = (tj < ti) | ((tj == ti) & (self.vid[idx[cj]] < self.vid[idx[ci]]))
+        ci, cj = ci[first], cj[first]
+        undecided, granted = free.copy(), np.zeros(n, dtype=bool)
+        while undecided.any():
+            lost = np.zeros(n, dtype=bool)
+            np.logical_or.at(lost, ci, granted[cj])
+            pending = np.zeros(n, dtype=bool)
+            np.logical_or.at(pending, ci, undecided[cj])
+            win = undecided & ~lost & ~pending
+            granted |= win
+            undecided &= ~(win | lost)
+        stop = claimant & ~granted
+        wait[stop] = np.maximum(to_stop[stop], 0.0)
+        return wait
+
+    # ---------------------------------------------------------------- dynamics
+    def step(self) -> None:
+        """Advance all vehicles by ``DT``, remove those past their exit, admit arrivals."""
+        cfg, t = self.cfg, self.tab
+        idx, grp = self._active_group()
+        if len(idx):
+            r, s, v, L = grp.r, grp.s, grp.v, grp.L
+            gap, v_l, hard_gap, waiting = self._interact(grp, grp)
+            self._latch_arrivals(idx)
+            zone_wait = self._conflict_wait(idx, grp, gap, v_l)
+            yielding = zone_wait < gap
+            gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
+            hard_gap = np.minimum(hard_gap, zone_wait + 0.3)
+            stop_s = t.stops[r, self.next_stop[idx]]
+            stop_gap = stop_s - (s + 0.5 * L)
+            a, T, s0 = self.a[idx], self.T[idx], self.s0[idx]
+            fi, fw = t.index(r, s)
+            env = t.lerp(t.env, fi, fw)
+            v0 = np.maximum(np.minimum(self.v0f[idx] * t.lerp(t.limit, fi, fw), env), 0.5)
+            sqab = 2.0 * np.sqrt(a * cfg.comfortable_decel)
+            inter = np.zeros_like(v)
+            # The stop line is a standing obstacle approached to within STOP_LINE_GAP.
+            for g, vl, gmin in ((gap, v_l, s0), (stop_gap, np.zeros_like(v), STOP_LINE_GAP)):
+                star = gmin + np.maximum(v * T + v * (v - vl) / sqab, 0.0)
+                inter = np.maximum(inter, np.where(np.isfinite(g), (star / np.maximum(g, 0.1)) ** 2, 0.0))
+            acc = np.clip(a * (1.0 - (v / v0) ** 4 - inter), -cfg.max_decel, a)
+            v_new = np.clip(v + acc * DT, 0.0, env)
+            ds = 0.5 * (v + v_new) * DT
+            # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
+            # the shared lanelets, never past the stop line.
+            hard = np.minimum(np.maximum(hard_gap - 0.3, 0.0), np.where(np.isfinite(stop_gap), np.maximum(stop_gap, 0.0), np.inf))
+            clamp = ds > hard
+            ds = np.where(clamp, hard, ds)
+            v_new = np.where(clamp, np.clip(2.0 * ds / DT - v, 0.0, v_new), v_new)
+            # All-way stops: standing still close to the line for stop_dwell releases it.
+            at_line = np.isfinite(stop_gap) & (stop_gap < STOP_LINE_GAP + 1.0) & (v_new < 0.2)
+            timer = np.where(at_line, self.stop_timer[idx] + DT, self.stop_timer[idx])
+            done = timer >= cfg.stop_dwell
+            self.next_stop[idx] += done
+            self.stop_timer[idx] = np.where(done, 0.0, timer)
+            self.s[idx] = s + ds
+            self.v[idx] = v_new
+            self.waiting[idx] = waiting
+            self.zone_stop[idx] = np.where(yielding, s + 0.5 * L + zone_wait, np.inf)
+            self.active[idx] = self.s[idx] < t.length[r]
+            self.n_clamped = int(clamp.sum())
+        self.time += DT
+        self._arrivals()
+
+    def _arrivals(self) -> None:
+        """Admit due arrivals: at most one per world and step (the others stay due), vectorised."""
+        cfg, rng, t = self.cfg, self.rng, self.tab
+        due = self.next_arrival <= self.time
+        if not due.any():
+            return
+        need = np.flatnonzero(due & (self.pending_route < 0))
+        if len(need):
+            e = need % due.shape[1]
+            pick = rng.integers(0, self.entry_nroutes[e])
+            self.pending_route.flat[need] = self.entry_routes[e, pick]
+        wd = np.flatnonzero(due.any(axis=1))
+        ed = due[wd].argmax(axis=1)
+        route = self.pending_route[wd, ed]
+        n = len(wd)
+        length = rng.uniform(*cfg.length, n)
+        mean, std = cfg.desired_speed_factor
+        v0f = np.clip(rng.normal(mean, std, n), 0.5, 1.0)
+        T, s0 = rng.uniform(*cfg.time_headway, n), rng.uniform(*cfg.min_gap, n)
+        first = t.offset[route]
+        v = np.minimum(v0f * t.limit[first], t.env[first])
+        # A newcomer can still stop comfortably before its route's first conflict cluster.
+        to_cluster = np.maximum(t.cluster_start[route, 0] - CONFLICT_MARGIN - 0.5 * length, 0.0)
+        v = np.minimum(v, np.sqrt(2.0 * cfg.comfortable_decel * to_cluster))
+        idx, act = self._active_group()
+        # The newcomer as a follower: room for it at the start of its route (it may enter slower).
+        new = _Group(wd, np.full(n, -0.01), route, length, v)
+        gap, v_l, _, waiting = self._interact(new, act)
+        short = gap < s0 + v * T
+        v = np.where(short, np.minimum(np.minimum(v, v_l), np.sqrt(2.0 * cfg.comfortable_decel * np.maximum(gap - s0, 0.0))), v)
+        ok = ~((gap < s0 + v * T) | (gap < s0))
+        # The newcomer as a leader: it must not appear closer than s0 + v T ahead of anyone
+        # (e.g. as a virtual leader projected onto a route it merges into).
+        sub = np.flatnonzero(np.isin(act.w, wd))
+        if len(sub):
+            fol = idx[sub]
+            g_back, _, _, _ = self._interact(
+                _Group(act.w[sub], act.s[sub], act.r[sub], act.L[sub], act.v[sub]),
+                _Group(wd, np.zeros(n), route, length, v, waiting),
+            )
+            bad = g_back < self.s0[fol] + self.v[fol] * self.T[fol]
+            ok[np.isin(wd, fol[bad] // self.cap)] = False
+        ok &= ~self._spawn_blocked(wd, route, length, v)
+        blocks = self.active.reshape(self.n_worlds, self.cap)[wd]
+        ok &= ~blocks.all(axis=1)
+        slot = wd * self.cap + blocks.argmin(axis=1)
+        self.next_arrival[wd[~ok], ed[~ok]] = self.time + SPAWN_RETRY_S  # blocked: try again later
+        if not ok.any():
+            return
+        slot, m = slot[ok], int(ok.sum())
+        self.pending_route[wd[ok], ed[ok]] = -1
+        self.next_arrival[wd[ok], ed[ok]] = self.time + rng.exponential(1.0 / cfg.arrival_rate, m)
+        self.active[slot], self.waiting[slot], self.zone_stop[slot] = True, waiting[ok], np.inf
+        self.vid[slot] = self.n_spawned + np.arange(m)
+        self.n_spawned += m
+        self.route[slot], self.s[slot], self.v[slot] = route[ok], 0.0, v[ok]
+        self.next_stop[slot], self.stop_timer[slot] = 0, 0.0
+        self.arrive_c[slot], self.arrive_t[slot] = -1, np.inf
+        self.v0f[slot], self.a[slot], self.T[slot], self.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
+        self.length[slot], self.width[slot] = length[ok], rng.uniform(*cfg.width, m)
+        self.lat_amp[slot] = rng.uniform(0.3, 1.0, (m, 2)) * cfg.lateral_amplitude
+        self.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
+        self.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
+        self.cut_share[slot] = rng.uniform(0.0, 1.0, m)
+
+    def _spawn_blocked(self, wd: np.ndarray, route: np.ndarray, length: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Per newcomer (world ``wd``, route, length m, speed m/s): whether it must not appear yet.
+
+        Blocked while a vehicle of another route of its world is within :data:`SPAWN_REACH` of the
+        newcomer's start point (it passes the entry), or, when the newcomer would appear inside
+        (or unable to stop before) its route's first conflict cluster, while a vehicle of a
+        conflicting route is inside that zone's cluster or less than ``APPROACH_DIST`` before it.
+        """
+        t = self.tab
+        idx, act = self._active_group()
+        ii, jj = _same_world_pairs(wd, act.w, self.n_worlds)
+        ra, rb, sj = route[ii], act.r[jj], act.s[jj]
+        near = (sj >= t.spawn_lo[ra, rb]) & (sj <= t.spawn_hi[ra, rb])
+        first = t.cluster_start[route, 0]
+        inside = first - CONFLICT_MARGIN - 0.5 * length < v**2 / (2.0 * COMMIT_DECEL)
+        fj, rj = sj + 0.5 * act.L[jj], sj - 0.5 * act.L[jj]
+        for z in t.zone:
+            ea, eb, b1 = z["ea"][ra, rb], z["eb"][ra, rb], z["b1"][ra, rb]
+            near |= inside[ii] & (ea == first[ii]) & (fj >= eb - CONFLICT_MARGIN - APPROACH_DIST) & (rj <= b1 + CONFLICT_MARGIN)
+        blocked = np.zeros(len(wd), dtype=bool)
+        np.logical_or.at(blocked, ii, near)
+        return blocked
+
+    # ---------------------------------------------------------------- output
+    def snapshot(self, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Active vehicles now (or the slots ``idx``, ascending): world, id, x, y (m), vx, vy (m/s),
+        psi (rad), length, width (m)."""
+        t = self.tab
+        idx = np.flatnonzero(self.active) if idx is None else idx
+        r, s, v = self.route[idx], self.s[idx], self.v[idx]
+        fi, fw = t.index(r, s)
+        px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
+        th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.line_curv, fi, fw)
+        amp, k, ph = self.lat_amp[idx], self.lat_k[idx], self.lat_ph[idx]
+        arg = k * s[:, None] + ph
+        f = self.cut_share[idx]
+        d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw)
+        dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw)
+        c, sn = np.cos(th), np.sin(th)
+        # Direction of motion of the offset path p + d n: (1 - kappa d) t + d' n.
+        ux = (1.0 - kappa * d) * c - dd * sn
+        uy = (1.0 - kappa * d) * sn + dd * c
+        return {
+            "world": idx // self.cap,
+            "vid": self.vid[idx],
+            "x": px - d * sn,
+            "y": py + d * c,
+            "vx": v * ux,
+            "vy": v * uy,
+            "psi": np.arctan2(uy, ux),
+            "length": self.length[idx],
+            "width": self.width[idx],
+        }
