@@ -38,13 +38,14 @@ repro: $(STAMP)
 	. $(VENV)/bin/activate && h2c-stage sweep $(if $(WORKERS),--workers $(WORKERS)) $(SWEEP_ARGS) && dvc repro && \
 	h2c-report readme
 
-# the suite on every core (pytest-xdist; the end-to-end modules share one tiny repository on one worker)
+# the suite on every core (pytest-xdist; a module's tests on one worker; the end-to-end modules share one tiny
+# repository, tests/conftest.py)
 test: $(STAMP)
-	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadgroup
+	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadfile
 
 # the edit-test loop: everything but the tests marked slow (DVC repositories, every map simulated)
 test-fast: $(STAMP)
-	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadgroup -m "not slow"
+	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadfile -m "not slow"
 
 # the test suite on every Python 3.11-3.13 found (PATH, then pyenv), each in a fresh clone of HEAD; for a
 # maintainer before a release (CI tests 3.11 only: its time limit)

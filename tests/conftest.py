@@ -1,13 +1,17 @@
-"""Shared fixtures: one tiny-params repository, run once per test session (per xdist worker: the end-to-end
-modules share the xdist group "tiny_repo", so one worker builds it) and copied by the tests that change it."""
+"""Shared fixtures: one tiny-params repository per test session, built once even under pytest-xdist (the first
+worker that needs it builds it under a file lock in the session's common temporary folder; the others wait and
+reuse it) and copied by the tests that change it."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 from tiny_pipeline import make_tiny_repo
 
 
@@ -20,23 +24,39 @@ def run_in(repo: Path, cmd: list[str]) -> subprocess.CompletedProcess[str]:
     return proc
 
 
+def _once(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
+    """``<session temp>/<name>``, built by ``build`` by the first process of the session that asks for it."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # shared by the workers of one session
+    path = root / name
+    with FileLock(str(path) + ".lock"):
+        if not (root / f"{name}.done").exists():
+            shutil.rmtree(path, ignore_errors=True)
+            build(path)
+            (root / f"{name}.done").touch()
+    return path
+
+
+def _template(repo: Path) -> None:
+    make_tiny_repo(repo)
+    run_in(repo, ["git", "add", "-A"])
+    run_in(repo, ["git", "commit", "-qm", "template"])
+
+
 @pytest.fixture(scope="session")
 def tiny_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A git + DVC repository on tiny params (tests/tiny_pipeline.py), committed, nothing run yet. Read-only:
     copy it (``shutil.copytree(..., symlinks=True)``) to change it."""
-    repo = make_tiny_repo(tmp_path_factory.mktemp("tiny") / "template")
-    run_in(repo, ["git", "add", "-A"])
-    run_in(repo, ["git", "commit", "-qm", "template"])
-    return repo
+    return _once(tmp_path_factory, "tiny-template", _template)
 
 
 @pytest.fixture(scope="session")
-def tiny_sequential(tiny_template: Path) -> Path:
+def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Path) -> Path:
     """The template after a plain, sequential ``dvc repro`` (its log in ``first_repro.log``): the reference
     numbers. Read-only, as the template."""
-    import shutil
+    def build(repo: Path) -> None:
+        shutil.copytree(tiny_template, repo, symlinks=True)
+        (repo / "first_repro.log").write_text(run_in(repo, ["dvc", "repro"]).stdout)
 
-    repo = tiny_template.parent / "sequential"
-    shutil.copytree(tiny_template, repo, symlinks=True)
-    (repo / "first_repro.log").write_text(run_in(repo, ["dvc", "repro"]).stdout)
-    return repo
+    return _once(tmp_path_factory, "tiny-sequential", build)

@@ -23,6 +23,7 @@ def _run(cmd: list[str], cwd: Path, ok: bool = True, pythonpath: Path | None = N
     env.pop("PYTHONPATH", None)
     if pythonpath is not None:
         env["PYTHONPATH"] = str(pythonpath)
+    env["COLUMNS"] = "200"  # rich's tables at full width
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
     if ok:
         assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
@@ -33,7 +34,7 @@ def _stages_run(output: str) -> set[str]:
     return set(re.findall(r"Running stage '([^']+)'", output))
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny_repo")]
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

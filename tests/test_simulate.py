@@ -130,19 +130,19 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> Non
     net = build_network(load_scenario_map(MAPS, scenario), scenario)
     sim = TrafficSim(net, cfg, split_rng(5, scenario, "train"), n_worlds=4)
     t = sim.tab
-    standing = np.zeros(len(sim.active))
+    standing = np.zeros(len(sim.veh.active))
     worst = 0.0
     for _ in range(int(240 / DT)):
         idx, grp = sim._active_group()
         gap = sim._interact(grp, grp)[0] if len(idx) else np.zeros(0)
         sim.step()
-        s, half = sim.s[idx], 0.5 * sim.length[idx]
-        start, end = t.cluster_start[sim.route[idx]], t.cluster_end[sim.route[idx]]
+        s, half = sim.veh.s[idx], 0.5 * sim.veh.length[idx]
+        start, end = t.cluster_start[sim.veh.route[idx]], t.cluster_end[sim.veh.route[idx]]
         inside = (((s + half)[:, None] > start) & ((s - half)[:, None] < end)).any(axis=1)
-        alone = inside & (sim.v[idx] < 0.3) & (gap > 8.0) & sim.active[idx]
+        alone = inside & (sim.veh.v[idx] < 0.3) & (gap > 8.0) & sim.veh.active[idx]
         standing[idx] = np.where(alone, standing[idx] + DT, 0.0)
         worst = max(worst, float(standing.max()))
-        standing[~sim.active] = 0.0
+        standing[~sim.veh.active] = 0.0
     assert worst <= 3.0, worst
 
 

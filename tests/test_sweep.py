@@ -54,7 +54,7 @@ def _metrics(repo: Path, run: str) -> dict:
     return json.loads((repo / "runs" / run / "metrics.json").read_text())
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny_repo")]
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -115,9 +115,12 @@ def cluster(template: Path):
 
 
 def test_sweep_runs_every_stale_run_with_the_sequential_numbers(template: Path, sequential: Path, cluster: Cluster) -> None:
+    """From the sequential repository without its runs (and without the reference predictors' metrics, an upstream
+    stage that the driver runs first), the sweep makes every run with the sequential numbers."""
     repo = template.parent / "swept"
-    shutil.copytree(template, repo, symlinks=True)
-    assert set(RUNS) <= _stale(repo)
+    shutil.copytree(sequential, repo, symlinks=True)
+    shutil.rmtree(repo / "runs")
+    assert _stale(repo) == {*RUNS, "reference", "aggregate"}
     t0 = time.perf_counter()
     swept = _run(["h2c-stage", "sweep", "--address", cluster.address], repo)
     (template.parent / "sweep_timing.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")

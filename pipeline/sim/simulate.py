@@ -52,7 +52,7 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   ``SHARED_TOL``; a crossing with a later part of the other route stays a zone) and on the
   approach to a roundabout ring (which the merge logic above handles), the routes have a
   conflict zone; a route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. Entry
-  into a cluster is a grant, recomputed every step (:meth:`TrafficSim._conflict_wait`): a vehicle
+  into a cluster is a grant, recomputed every step (:func:`pipeline.sim.traffic.conflict_grant`): a vehicle
   inside a cluster, or unable to stop before it braking at ``COMMIT_DECEL``, holds every zone of
   the cluster it has not cleared; a claimant (within ``APPROACH_DIST`` of the cluster) is granted
   when no zone of its cluster is held by another vehicle, its exit has room (the box rule: its
@@ -74,7 +74,7 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   heading ``psi_rad`` is the direction of motion of the offset path, ``vx, vy`` its velocity
   (consistent with finite differences of x, y).
 * **Worlds**: a split simulates ``K`` independent replicas of the scenario in one set of arrays
-  (:class:`TrafficSim`; vehicles only interact within their world), ``K`` =
+  (:class:`pipeline.sim.traffic.TrafficSim`; vehicles only interact within their world), ``K`` =
   ``ceil(expected cases / windows_per_world)`` clipped to ``[1, max_worlds]``
   (:func:`n_worlds_for`; expected cases = samples / 8 for train). The warm-up is paid once per
   world. ``K`` depends on the requested count, so a larger request is not an extension of a

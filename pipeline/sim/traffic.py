@@ -2,6 +2,8 @@
 :class:`TrafficSim` (many independent worlds in one set of arrays). The model: :mod:`pipeline.sim.simulate`."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from pipeline.sim.routes import RoadNetwork
@@ -12,7 +14,62 @@ from pipeline.sim.config import (
 from pipeline.sim.tables import RouteTables, route_tables
 
 
-class _Group:
+@dataclass
+class Vehicles:
+    """Every vehicle slot's state, as flat arrays of one length (slot = world * capacity + k): whether it holds a
+    vehicle, its route, position s along it (m), speed v (m/s), all-way-stop and conflict-negotiation state, and
+    its constants (drawn at arrival): desired speed factor, IDM a (m/s^2), T (s), s0 (m), size (m), lateral
+    offsets."""
+
+    active: np.ndarray  # bool
+    waiting: np.ndarray  # bool: yielding (waiting for a priority vehicle) in the last step
+    zone_stop: np.ndarray  # waiting before a conflict cluster in the last step: where on its route it stops (m), else +inf
+    vid: np.ndarray  # int64: unique over all worlds, increasing with spawn time
+    route: np.ndarray  # int64
+    s: np.ndarray
+    v: np.ndarray
+    next_stop: np.ndarray  # int64: index of the next all-way-stop line on the route
+    stop_timer: np.ndarray  # s stood at that line
+    arrive_c: np.ndarray  # int64: next conflict cluster (index on the route, -1: none)
+    arrive_t: np.ndarray  # latched arrival time there (s, +inf until latched)
+    v0f: np.ndarray
+    a: np.ndarray
+    T: np.ndarray
+    s0: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    lat_amp: np.ndarray  # [n, 2] m: the two lateral sinusoids
+    cut_share: np.ndarray  # share (0..1) of the route's curve-cutting offset the driver takes
+    lat_k: np.ndarray  # [n, 2] rad/m
+    lat_ph: np.ndarray  # [n, 2] rad
+
+    @classmethod
+    def empty(cls, n: int) -> Vehicles:
+        """``n`` free slots."""
+        return cls(
+            active=np.zeros(n, dtype=bool), waiting=np.zeros(n, dtype=bool), zone_stop=np.full(n, np.inf),
+            vid=np.zeros(n, dtype=np.int64), route=np.zeros(n, dtype=np.int64), s=np.zeros(n), v=np.zeros(n),
+            next_stop=np.zeros(n, dtype=np.int64), stop_timer=np.zeros(n), arrive_c=np.full(n, -1, dtype=np.int64),
+            arrive_t=np.full(n, np.inf), v0f=np.ones(n), a=np.ones(n), T=np.ones(n), s0=np.ones(n), length=np.ones(n),
+            width=np.ones(n), lat_amp=np.zeros((n, 2)), cut_share=np.zeros(n), lat_k=np.ones((n, 2)),
+            lat_ph=np.zeros((n, 2)),
+        )
+
+
+def idm_acceleration(v: np.ndarray, v0: np.ndarray, a: np.ndarray, T: np.ndarray, comfortable_decel: float,
+                     max_decel: float, obstacles: list[tuple[np.ndarray, np.ndarray, np.ndarray | float]]) -> np.ndarray:
+    """Intelligent Driver Model acceleration (m/s^2; Treiber et al., 2000) of vehicles at speed ``v`` with desired
+    speed ``v0`` (m/s), maximum acceleration ``a`` and time headway ``T`` (s), bounded to [-max_decel, a]. Each
+    obstacle is (bumper gap m, +inf: none; its speed m/s; the minimum gap s0 m): the strongest interaction counts."""
+    sqab = 2.0 * np.sqrt(a * comfortable_decel)
+    inter = np.zeros_like(v)
+    for g, vl, gmin in obstacles:
+        star = gmin + np.maximum(v * T + v * (v - vl) / sqab, 0.0)
+        inter = np.maximum(inter, np.where(np.isfinite(g), (star / np.maximum(g, 0.1)) ** 2, 0.0))
+    return np.clip(a * (1.0 - (v / v0) ** 4 - inter), -max_decel, a)
+
+
+class VehicleGroup:
     """A set of vehicles (or would-be vehicles) for the pairwise interaction: world index (sorted
     ascending for candidate sets), position s (m), route, length (m), speed (m/s), yielding-wait flag."""
 
@@ -35,6 +92,178 @@ def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np
     ii = np.repeat(np.arange(len(fw)), cnt)
     jj = np.arange(len(ii)) + np.repeat(start[fw] - (np.cumsum(cnt) - cnt), cnt)
     return ii, jj
+
+
+def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
+            c: VehicleGroup) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
+
+    Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
+    leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
+    is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
+    the follower is yielding. A follower never leads itself (strictly ahead).
+    """
+    t, cfg = tab, cfg
+    n = len(f.s)
+    gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
+    if n and len(c.s):
+        ii, jj = _same_world_pairs(f.w, c.w, n_worlds)
+        ra, rb = f.r[ii], c.r[jj]
+        sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
+        # Cheap bounds over the pair's runs first: most pairs cannot interact.
+        b0_min = t.b0_min[ra, rb]
+        lead = (sj + t.off_max[ra, rb] - si > 1e-6) & (sj + t.off_min[ra, rb] - si < cfg.lookahead)
+        lead &= (sj - hj <= t.b1_max[ra, rb]) & (sj >= b0_min - cfg.merge_zone)
+        yld = t.yields_any[ra, rb] & (sj - hj < t.b0_max[ra, rb] + 1.0) & (b0_min - sj < cfg.lookahead)
+        keep = np.flatnonzero(lead | yld)
+        ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
+        vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
+        d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
+        zfb = t.zone_first_b[ra, rb]
+        c_stop = c.zone_stop[jj]
+        for off_k, b0_k, b1_k, prio_k in zip(t.off, t.b0, t.b1, t.prio):
+            off, b0, b1, prio = off_k[ra, rb], b0_k[ra, rb], b1_k[ra, rb], prio_k[ra, rb]
+            ahead = sj + off - si
+            a0 = b0 + off
+            on_run = sj >= b0
+            # Virtual leaders: a vehicle about to reach the shared run is projected onto the
+            # follower's route by its distance to the run while both are within merge_zone of
+            # it. A priority follower ignores a yielding vehicle only while that one waits.
+            near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
+            near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
+            # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
+            # one not yet at that zone's cluster is not a virtual leader.
+            near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
+            ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
+            d_all = np.minimum(d_all, np.where(ok & (on_run | near), ahead, np.inf))
+            # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
+            real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
+            d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
+            # Yielding: wait before the run while a priority vehicle will reach it within
+            # accept_gap or is entering it; one that can no longer stop before the run with
+            # max_decel goes on.
+            eta = (b0 - sj) / np.maximum(vj, 1.0)
+            wait_gap = a0 - si - hi - 1.0
+            conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
+            conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
+            d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
+        if f is c:
+            # Mutual leaders (two vehicles side by side, each projected just ahead of the other
+            # through different runs): only the one behind in the map follows, judged by the
+            # offset between the two along the sum of their headings (antisymmetric; ties: the
+            # larger slot index follows).
+            key, rev = ii * n + jj, jj * n + ii
+            pos = np.minimum(np.searchsorted(key, rev), len(key) - 1)
+            mutual = np.flatnonzero((key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos]))
+            if len(mutual):
+                mi, mj = ii[mutual], jj[mutual]
+                pi, wi = t.index(f.r[mi], f.s[mi])
+                pj, wj_ = t.index(c.r[mj], c.s[mj])
+                dx = t.lerp(t.x, pj, wj_) - t.lerp(t.x, pi, wi)
+                dy = t.lerp(t.y, pj, wj_) - t.lerp(t.y, pi, wi)
+                hi_, hj_ = t.lerp(t.heading, pi, wi), t.lerp(t.heading, pj, wj_)
+                ahead_map = dx * (np.cos(hi_) + np.cos(hj_)) + dy * (np.sin(hi_) + np.sin(hj_))
+                drop = mutual[(ahead_map < 0) | ((ahead_map == 0) & (mi < mj))]
+                d_all[drop], d_hard[drop] = np.inf, np.inf
+        best = np.full(n, np.inf)
+        np.minimum.at(best, ii, d_all)
+        np.minimum.at(hard, ii, d_hard)
+        np.minimum.at(wait, ii, d_wait)
+        # The leader: the first candidate (slot order) at the smallest distance.
+        sel = np.flatnonzero(np.isfinite(d_all) & (d_all == best[ii]))
+        sel = sel[np.concatenate([[True], ii[sel][1:] != ii[sel][:-1]])] if len(sel) else sel
+        fi, cj = ii[sel], jj[sel]
+        gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
+        v_l[fi] = c.v[cj]
+    use_wait = wait < gap
+    return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
+
+
+def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
+                   gap: np.ndarray, v_l: np.ndarray) -> np.ndarray:
+    """Distance (m) from each active vehicle's front bumper to the stop point of its next
+    conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
+    bumper gap (m) and speed (m/s) of its leader.
+
+    The rule is a grant, recomputed every step:
+
+    * a vehicle **holds** every zone of a cluster from the cluster's stop point (its front
+      ``CONFLICT_MARGIN`` m before the entry) until its rear clears the zone (plus
+      ``CONFLICT_MARGIN``), and from the moment it can no longer stop before the cluster
+      braking at :data:`COMMIT_DECEL`; holders never wait (they clear the zone);
+    * a **claimant** (stop point within ``APPROACH_DIST``, not holding) may enter its next
+      cluster only if (1) no other vehicle holds one of the cluster's zones, (2) its exit has
+      room (its leader is faster than :data:`BOX_LEADER_SPEED` or leaves room for the car
+      beyond the cluster), (3) at zones where the map gives the other route the right of way
+      (``right_of_way`` elements, else the roundabout ring), no priority vehicle that is ready
+      to go (not queued behind a slow leader) would reach the zone within ``accept_gap`` s, and
+      (4) no claimant of a conflicting zone that precedes it is granted. Precedence among
+      claimants is first to arrive (latched by :meth:`_latch_arrivals`), ties to the smaller
+      vehicle id: a strict total order, so the greedy grant in that order is well defined and
+      the first claimant of every conflict group whose exit has room always goes;
+    * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place.
+
+    A queued car (exit blocked) waits before the cluster, never inside it, so queues never
+    reach into an intersection and cannot close a cycle through it.
+    """
+    t, cfg = tab, cfg
+    n = len(g.s)
+    wait = np.full(n, np.inf)
+    if not n or not t.zone:
+        return wait
+    c = veh.arrive_c[idx]
+    has = c >= 0
+    front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
+    entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
+    exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], 0.0)
+    to_stop = entry - CONFLICT_MARGIN - front
+    committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
+    claimant = has & ~committed & (to_stop < APPROACH_DIST)
+    queued = (gap < veh.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
+    room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
+    ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
+    box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
+    ii, jj = _same_world_pairs(g.w, g.w, n_worlds)
+    keep = np.flatnonzero(t.has_zone[g.r[ii], g.r[jj]] & (ii != jj) & claimant[ii])
+    ii, jj = ii[keep], jj[keep]
+    ra, rb = g.r[ii], g.r[jj]
+    entry_i, entry_j = entry[ii], entry[jj]
+    fj, rj, vj = front[jj], rear[jj], g.v[jj]
+    blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
+    contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
+    for z in t.zone:
+        ea = z["ea"][ra, rb]
+        mine = np.isfinite(ea) & (ea == entry_i)
+        if not mine.any():
+            continue
+        b0, b1, eb, prio = z["b0"][ra, rb], z["b1"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
+        holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
+        eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
+        priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj]
+        blocked |= holds | priority
+        contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
+    free = claimant & box_ok
+    np.logical_and.at(free, ii, ~blocked)
+    # Greedy grant in precedence order, in parallel rounds: a free claimant is granted once every
+    # contender that precedes it is decided and none of those is granted.
+    sel = np.flatnonzero(contend & free[jj])
+    ci, cj = ii[sel], jj[sel]
+    ti, tj = veh.arrive_t[idx[ci]], veh.arrive_t[idx[cj]]
+    first = (tj < ti) | ((tj == ti) & (veh.vid[idx[cj]] < veh.vid[idx[ci]]))
+    ci, cj = ci[first], cj[first]
+    undecided, granted = free.copy(), np.zeros(n, dtype=bool)
+    while undecided.any():
+        lost = np.zeros(n, dtype=bool)
+        np.logical_or.at(lost, ci, granted[cj])
+        pending = np.zeros(n, dtype=bool)
+        np.logical_or.at(pending, ci, undecided[cj])
+        win = undecided & ~lost & ~pending
+        granted |= win
+        undecided &= ~(win | lost)
+    stop = claimant & ~granted
+    wait[stop] = np.maximum(to_stop[stop], 0.0)
+    return wait
+
 
 
 class TrafficSim:
@@ -71,117 +300,14 @@ class TrafficSim:
         self.time = 0.0
         self.next_arrival = rng.exponential(1.0 / cfg.arrival_rate, (self.n_worlds, len(entries)))
         self.pending_route = np.full((self.n_worlds, len(entries)), -1, dtype=np.int64)
-        c = self.n_worlds * self.cap
-        self.active = np.zeros(c, dtype=bool)
-        self.waiting = np.zeros(c, dtype=bool)  # yielding (waiting for a priority vehicle) in the last step
-        # Waiting before a conflict cluster in the last step: where on its route (m) it stops, else +inf.
-        self.zone_stop = np.full(c, np.inf)
-        self.vid = np.zeros(c, dtype=np.int64)
-        self.route = np.zeros(c, dtype=np.int64)
-        self.s = np.zeros(c)
-        self.v = np.zeros(c)
-        self.next_stop = np.zeros(c, dtype=np.int64)
-        self.stop_timer = np.zeros(c)
-        # Conflict negotiation: next cluster (index on the route, -1 none) and the latched arrival
-        # time there (s, +inf until latched).
-        self.arrive_c = np.full(c, -1, dtype=np.int64)
-        self.arrive_t = np.full(c, np.inf)
-        # Per-vehicle constants: desired speed factor, IDM a, T, s0, size, lateral sinusoids.
-        self.v0f, self.a, self.T, self.s0 = (np.ones(c) for _ in range(4))
-        self.length, self.width = np.ones(c), np.ones(c)
-        self.lat_amp = np.zeros((c, 2))
-        self.cut_share = np.zeros(c)  # share (0..1) of the route's curve-cutting offset the driver takes
-        self.lat_k = np.ones((c, 2))
-        self.lat_ph = np.zeros((c, 2))
+        self.veh = Vehicles.empty(self.n_worlds * self.cap)
         self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
 
-    def _active_group(self) -> tuple[np.ndarray, _Group]:
-        idx = np.flatnonzero(self.active)
-        return idx, _Group(idx // self.cap, self.s[idx], self.route[idx], self.length[idx], self.v[idx], self.waiting[idx], self.zone_stop[idx])
-
-    # ---------------------------------------------------------------- interaction
-    def _interact(self, f: _Group, c: _Group) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
-
-        Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
-        leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
-        is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
-        the follower is yielding. A follower never leads itself (strictly ahead).
-        """
-        t, cfg = self.tab, self.cfg
-        n = len(f.s)
-        gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
-        if n and len(c.s):
-            ii, jj = _same_world_pairs(f.w, c.w, self.n_worlds)
-            ra, rb = f.r[ii], c.r[jj]
-            sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
-            # Cheap bounds over the pair's runs first: most pairs cannot interact.
-            b0_min = t.b0_min[ra, rb]
-            lead = (sj + t.off_max[ra, rb] - si > 1e-6) & (sj + t.off_min[ra, rb] - si < cfg.lookahead)
-            lead &= (sj - hj <= t.b1_max[ra, rb]) & (sj >= b0_min - cfg.merge_zone)
-            yld = t.yields_any[ra, rb] & (sj - hj < t.b0_max[ra, rb] + 1.0) & (b0_min - sj < cfg.lookahead)
-            keep = np.flatnonzero(lead | yld)
-            ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
-            vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
-            d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
-            zfb = t.zone_first_b[ra, rb]
-            c_stop = c.zone_stop[jj]
-            for off_k, b0_k, b1_k, prio_k in zip(t.off, t.b0, t.b1, t.prio):
-                off, b0, b1, prio = off_k[ra, rb], b0_k[ra, rb], b1_k[ra, rb], prio_k[ra, rb]
-                ahead = sj + off - si
-                a0 = b0 + off
-                on_run = sj >= b0
-                # Virtual leaders: a vehicle about to reach the shared run is projected onto the
-                # follower's route by its distance to the run while both are within merge_zone of
-                # it. A priority follower ignores a yielding vehicle only while that one waits.
-                near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
-                near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
-                # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
-                # one not yet at that zone's cluster is not a virtual leader.
-                near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
-                ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
-                d_all = np.minimum(d_all, np.where(ok & (on_run | near), ahead, np.inf))
-                # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
-                real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
-                d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
-                # Yielding: wait before the run while a priority vehicle will reach it within
-                # accept_gap or is entering it; one that can no longer stop before the run with
-                # max_decel goes on.
-                eta = (b0 - sj) / np.maximum(vj, 1.0)
-                wait_gap = a0 - si - hi - 1.0
-                conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
-                conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
-                d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
-            if f is c:
-                # Mutual leaders (two vehicles side by side, each projected just ahead of the other
-                # through different runs): only the one behind in the map follows, judged by the
-                # offset between the two along the sum of their headings (antisymmetric; ties: the
-                # larger slot index follows).
-                key, rev = ii * n + jj, jj * n + ii
-                pos = np.minimum(np.searchsorted(key, rev), len(key) - 1)
-                mutual = np.flatnonzero((key[pos] == rev) & np.isfinite(d_all) & np.isfinite(d_all[pos]))
-                if len(mutual):
-                    mi, mj = ii[mutual], jj[mutual]
-                    pi, wi = t.index(f.r[mi], f.s[mi])
-                    pj, wj_ = t.index(c.r[mj], c.s[mj])
-                    dx = t.lerp(t.x, pj, wj_) - t.lerp(t.x, pi, wi)
-                    dy = t.lerp(t.y, pj, wj_) - t.lerp(t.y, pi, wi)
-                    hi_, hj_ = t.lerp(t.heading, pi, wi), t.lerp(t.heading, pj, wj_)
-                    ahead_map = dx * (np.cos(hi_) + np.cos(hj_)) + dy * (np.sin(hi_) + np.sin(hj_))
-                    drop = mutual[(ahead_map < 0) | ((ahead_map == 0) & (mi < mj))]
-                    d_all[drop], d_hard[drop] = np.inf, np.inf
-            best = np.full(n, np.inf)
-            np.minimum.at(best, ii, d_all)
-            np.minimum.at(hard, ii, d_hard)
-            np.minimum.at(wait, ii, d_wait)
-            # The leader: the first candidate (slot order) at the smallest distance.
-            sel = np.flatnonzero(np.isfinite(d_all) & (d_all == best[ii]))
-            sel = sel[np.concatenate([[True], ii[sel][1:] != ii[sel][:-1]])] if len(sel) else sel
-            fi, cj = ii[sel], jj[sel]
-            gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
-            v_l[fi] = c.v[cj]
-        use_wait = wait < gap
-        return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
+    def _active_group(self) -> tuple[np.ndarray, VehicleGroup]:
+        idx = np.flatnonzero(self.veh.active)
+        veh = self.veh
+        return idx, VehicleGroup(idx // self.cap, veh.s[idx], veh.route[idx], veh.length[idx], veh.v[idx], veh.waiting[idx],
+                                 veh.zone_stop[idx])
 
     def _latch_arrivals(self, idx: np.ndarray) -> None:
         """Update each active vehicle's next conflict cluster and its latched arrival time there.
@@ -193,128 +319,39 @@ class TrafficSim:
         first-to-arrive order at a cluster never changes afterwards.
         """
         t = self.tab
-        r, s, v, L = self.route[idx], self.s[idx], self.v[idx], self.length[idx]
+        r, s, v, L = self.veh.route[idx], self.veh.s[idx], self.veh.v[idx], self.veh.length[idx]
         start = t.cluster_start[r]
         ahead = np.isfinite(start) & (start - CONFLICT_MARGIN > (s + 0.5 * L)[:, None])
         c = np.where(ahead.any(axis=1), np.argmax(ahead, axis=1), -1)
-        changed = c != self.arrive_c[idx]
-        self.arrive_c[idx] = c
-        self.arrive_t[idx] = np.where(changed, np.inf, self.arrive_t[idx])
+        changed = c != self.veh.arrive_c[idx]
+        self.veh.arrive_c[idx] = c
+        self.veh.arrive_t[idx] = np.where(changed, np.inf, self.veh.arrive_t[idx])
         dist = np.where(c >= 0, start[np.arange(len(c)), np.maximum(c, 0)], np.inf) - CONFLICT_MARGIN - (s + 0.5 * L)
-        latch = ~np.isfinite(self.arrive_t[idx]) & (dist < APPROACH_DIST)
+        latch = ~np.isfinite(self.veh.arrive_t[idx]) & (dist < APPROACH_DIST)
         eta = self.time + np.maximum(dist, 0.0) / np.maximum(v, CONFLICT_MIN_SPEED)
-        self.arrive_t[idx] = np.where(latch, eta, self.arrive_t[idx])
+        self.veh.arrive_t[idx] = np.where(latch, eta, self.veh.arrive_t[idx])
 
-    def _conflict_wait(self, idx: np.ndarray, g: _Group, gap: np.ndarray, v_l: np.ndarray) -> np.ndarray:
-        """Distance (m) from each active vehicle's front bumper to the stop point of its next
-        conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
-        bumper gap (m) and speed (m/s) of its leader.
-
-        The rule is a grant, recomputed every step:
-
-        * a vehicle **holds** every zone of a cluster from the cluster's stop point (its front
-          ``CONFLICT_MARGIN`` m before the entry) until its rear clears the zone (plus
-          ``CONFLICT_MARGIN``), and from the moment it can no longer stop before the cluster
-          braking at :data:`COMMIT_DECEL`; holders never wait (they clear the zone);
-        * a **claimant** (stop point within ``APPROACH_DIST``, not holding) may enter its next
-          cluster only if (1) no other vehicle holds one of the cluster's zones, (2) its exit has
-          room (its leader is faster than :data:`BOX_LEADER_SPEED` or leaves room for the car
-          beyond the cluster), (3) at zones where the map gives the other route the right of way
-          (``right_of_way`` elements, else the roundabout ring), no priority vehicle that is ready
-          to go (not queued behind a slow leader) would reach the zone within ``accept_gap`` s, and
-          (4) no claimant of a conflicting zone that precedes it is granted. Precedence among
-          claimants is first to arrive (latched by :meth:`_latch_arrivals`), ties to the smaller
-          vehicle id: a strict total order, so the greedy grant in that order is well defined and
-          the first claimant of every conflict group whose exit has room always goes;
-        * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place.
-
-        A queued car (exit blocked) waits before the cluster, never inside it, so queues never
-        reach into an intersection and cannot close a cycle through it.
-        """
-        t, cfg = self.tab, self.cfg
-        n = len(g.s)
-        wait = np.full(n, np.inf)
-        if not n or not t.zone:
-            return wait
-        c = self.arrive_c[idx]
-        has = c >= 0
-        front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
-        entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
-        exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], 0.0)
-        to_stop = entry - CONFLICT_MARGIN - front
-        committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
-        claimant = has & ~committed & (to_stop < APPROACH_DIST)
-        queued = (gap < self.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
-        room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
-        ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
-        box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
-        ii, jj = _same_world_pairs(g.w, g.w, self.n_worlds)
-        keep = np.flatnonzero(t.has_zone[g.r[ii], g.r[jj]] & (ii != jj) & claimant[ii])
-        ii, jj = ii[keep], jj[keep]
-        ra, rb = g.r[ii], g.r[jj]
-        entry_i, entry_j = entry[ii], entry[jj]
-        fj, rj, vj = front[jj], rear[jj], g.v[jj]
-        blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
-        contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
-        for z in t.zone:
-            ea = z["ea"][ra, rb]
-            mine = np.isfinite(ea) & (ea == entry_i)
-            if not mine.any():
-                continue
-            b0, b1, eb, prio = z["b0"][ra, rb], z["b1"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
-            holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
-            eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
-            priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj]
-            blocked |= holds | priority
-            contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
-        free = claimant & box_ok
-        np.logical_and.at(free, ii, ~blocked)
-        # Greedy grant in precedence order, in parallel rounds: a free claimant is granted once every
-        # contender that precedes it is decided and none of those is granted.
-        sel = np.flatnonzero(contend & free[jj])
-        ci, cj = ii[sel], jj[sel]
-        ti, tj = self.arrive_t[idx[ci]], self.arrive_t[idx[cj]]
-        first = (tj < ti) | ((tj == ti) & (self.vid[idx[cj]] < self.vid[idx[ci]]))
-        ci, cj = ci[first], cj[first]
-        undecided, granted = free.copy(), np.zeros(n, dtype=bool)
-        while undecided.any():
-            lost = np.zeros(n, dtype=bool)
-            np.logical_or.at(lost, ci, granted[cj])
-            pending = np.zeros(n, dtype=bool)
-            np.logical_or.at(pending, ci, undecided[cj])
-            win = undecided & ~lost & ~pending
-            granted |= win
-            undecided &= ~(win | lost)
-        stop = claimant & ~granted
-        wait[stop] = np.maximum(to_stop[stop], 0.0)
-        return wait
-
-    # ---------------------------------------------------------------- dynamics
     def step(self) -> None:
         """Advance all vehicles by ``DT``, remove those past their exit, admit arrivals."""
         cfg, t = self.cfg, self.tab
         idx, grp = self._active_group()
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
-            gap, v_l, hard_gap, waiting = self._interact(grp, grp)
+            gap, v_l, hard_gap, waiting = leaders(self.tab, self.cfg, self.n_worlds, grp, grp)
             self._latch_arrivals(idx)
-            zone_wait = self._conflict_wait(idx, grp, gap, v_l)
+            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l)
             yielding = zone_wait < gap
             gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
             hard_gap = np.minimum(hard_gap, zone_wait + 0.3)
-            stop_s = t.stops[r, self.next_stop[idx]]
+            stop_s = t.stops[r, self.veh.next_stop[idx]]
             stop_gap = stop_s - (s + 0.5 * L)
-            a, T, s0 = self.a[idx], self.T[idx], self.s0[idx]
+            a, T, s0 = self.veh.a[idx], self.veh.T[idx], self.veh.s0[idx]
             fi, fw = t.index(r, s)
             env = t.lerp(t.env, fi, fw)
-            v0 = np.maximum(np.minimum(self.v0f[idx] * t.lerp(t.limit, fi, fw), env), 0.5)
-            sqab = 2.0 * np.sqrt(a * cfg.comfortable_decel)
-            inter = np.zeros_like(v)
+            v0 = np.maximum(np.minimum(self.veh.v0f[idx] * t.lerp(t.limit, fi, fw), env), 0.5)
             # The stop line is a standing obstacle approached to within STOP_LINE_GAP.
-            for g, vl, gmin in ((gap, v_l, s0), (stop_gap, np.zeros_like(v), STOP_LINE_GAP)):
-                star = gmin + np.maximum(v * T + v * (v - vl) / sqab, 0.0)
-                inter = np.maximum(inter, np.where(np.isfinite(g), (star / np.maximum(g, 0.1)) ** 2, 0.0))
-            acc = np.clip(a * (1.0 - (v / v0) ** 4 - inter), -cfg.max_decel, a)
+            acc = idm_acceleration(v, v0, a, T, cfg.comfortable_decel, cfg.max_decel,
+                                   [(gap, v_l, s0), (stop_gap, np.zeros_like(v), STOP_LINE_GAP)])
             v_new = np.clip(v + acc * DT, 0.0, env)
             ds = 0.5 * (v + v_new) * DT
             # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
@@ -325,15 +362,15 @@ class TrafficSim:
             v_new = np.where(clamp, np.clip(2.0 * ds / DT - v, 0.0, v_new), v_new)
             # All-way stops: standing still close to the line for stop_dwell releases it.
             at_line = np.isfinite(stop_gap) & (stop_gap < STOP_LINE_GAP + 1.0) & (v_new < 0.2)
-            timer = np.where(at_line, self.stop_timer[idx] + DT, self.stop_timer[idx])
+            timer = np.where(at_line, self.veh.stop_timer[idx] + DT, self.veh.stop_timer[idx])
             done = timer >= cfg.stop_dwell
-            self.next_stop[idx] += done
-            self.stop_timer[idx] = np.where(done, 0.0, timer)
-            self.s[idx] = s + ds
-            self.v[idx] = v_new
-            self.waiting[idx] = waiting
-            self.zone_stop[idx] = np.where(yielding, s + 0.5 * L + zone_wait, np.inf)
-            self.active[idx] = self.s[idx] < t.length[r]
+            self.veh.next_stop[idx] += done
+            self.veh.stop_timer[idx] = np.where(done, 0.0, timer)
+            self.veh.s[idx] = s + ds
+            self.veh.v[idx] = v_new
+            self.veh.waiting[idx] = waiting
+            self.veh.zone_stop[idx] = np.where(yielding, s + 0.5 * L + zone_wait, np.inf)
+            self.veh.active[idx] = self.veh.s[idx] < t.length[r]
             self.n_clamped = int(clamp.sum())
         self.time += DT
         self._arrivals()
@@ -364,8 +401,8 @@ class TrafficSim:
         v = np.minimum(v, np.sqrt(2.0 * cfg.comfortable_decel * to_cluster))
         idx, act = self._active_group()
         # The newcomer as a follower: room for it at the start of its route (it may enter slower).
-        new = _Group(wd, np.full(n, -0.01), route, length, v)
-        gap, v_l, _, waiting = self._interact(new, act)
+        new = VehicleGroup(wd, np.full(n, -0.01), route, length, v)
+        gap, v_l, _, waiting = leaders(self.tab, self.cfg, self.n_worlds, new, act)
         short = gap < s0 + v * T
         v = np.where(short, np.minimum(np.minimum(v, v_l), np.sqrt(2.0 * cfg.comfortable_decel * np.maximum(gap - s0, 0.0))), v)
         ok = ~((gap < s0 + v * T) | (gap < s0))
@@ -374,14 +411,14 @@ class TrafficSim:
         sub = np.flatnonzero(np.isin(act.w, wd))
         if len(sub):
             fol = idx[sub]
-            g_back, _, _, _ = self._interact(
-                _Group(act.w[sub], act.s[sub], act.r[sub], act.L[sub], act.v[sub]),
-                _Group(wd, np.zeros(n), route, length, v, waiting),
+            g_back, _, _, _ = leaders(self.tab, self.cfg, self.n_worlds, 
+                VehicleGroup(act.w[sub], act.s[sub], act.r[sub], act.L[sub], act.v[sub]),
+                VehicleGroup(wd, np.zeros(n), route, length, v, waiting),
             )
-            bad = g_back < self.s0[fol] + self.v[fol] * self.T[fol]
+            bad = g_back < self.veh.s0[fol] + self.veh.v[fol] * self.veh.T[fol]
             ok[np.isin(wd, fol[bad] // self.cap)] = False
         ok &= ~self._spawn_blocked(wd, route, length, v)
-        blocks = self.active.reshape(self.n_worlds, self.cap)[wd]
+        blocks = self.veh.active.reshape(self.n_worlds, self.cap)[wd]
         ok &= ~blocks.all(axis=1)
         slot = wd * self.cap + blocks.argmin(axis=1)
         self.next_arrival[wd[~ok], ed[~ok]] = self.time + SPAWN_RETRY_S  # blocked: try again later
@@ -390,18 +427,18 @@ class TrafficSim:
         slot, m = slot[ok], int(ok.sum())
         self.pending_route[wd[ok], ed[ok]] = -1
         self.next_arrival[wd[ok], ed[ok]] = self.time + rng.exponential(1.0 / cfg.arrival_rate, m)
-        self.active[slot], self.waiting[slot], self.zone_stop[slot] = True, waiting[ok], np.inf
-        self.vid[slot] = self.n_spawned + np.arange(m)
+        self.veh.active[slot], self.veh.waiting[slot], self.veh.zone_stop[slot] = True, waiting[ok], np.inf
+        self.veh.vid[slot] = self.n_spawned + np.arange(m)
         self.n_spawned += m
-        self.route[slot], self.s[slot], self.v[slot] = route[ok], 0.0, v[ok]
-        self.next_stop[slot], self.stop_timer[slot] = 0, 0.0
-        self.arrive_c[slot], self.arrive_t[slot] = -1, np.inf
-        self.v0f[slot], self.a[slot], self.T[slot], self.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
-        self.length[slot], self.width[slot] = length[ok], rng.uniform(*cfg.width, m)
-        self.lat_amp[slot] = rng.uniform(0.3, 1.0, (m, 2)) * cfg.lateral_amplitude
-        self.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
-        self.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
-        self.cut_share[slot] = rng.uniform(0.0, 1.0, m)
+        self.veh.route[slot], self.veh.s[slot], self.veh.v[slot] = route[ok], 0.0, v[ok]
+        self.veh.next_stop[slot], self.veh.stop_timer[slot] = 0, 0.0
+        self.veh.arrive_c[slot], self.veh.arrive_t[slot] = -1, np.inf
+        self.veh.v0f[slot], self.veh.a[slot], self.veh.T[slot], self.veh.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
+        self.veh.length[slot], self.veh.width[slot] = length[ok], rng.uniform(*cfg.width, m)
+        self.veh.lat_amp[slot] = rng.uniform(0.3, 1.0, (m, 2)) * cfg.lateral_amplitude
+        self.veh.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
+        self.veh.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
+        self.veh.cut_share[slot] = rng.uniform(0.0, 1.0, m)
 
     def _spawn_blocked(self, wd: np.ndarray, route: np.ndarray, length: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Per newcomer (world ``wd``, route, length m, speed m/s): whether it must not appear yet.
@@ -431,14 +468,14 @@ class TrafficSim:
         """Active vehicles now (or the slots ``idx``, ascending): world, id, x, y (m), vx, vy (m/s),
         psi (rad), length, width (m)."""
         t = self.tab
-        idx = np.flatnonzero(self.active) if idx is None else idx
-        r, s, v = self.route[idx], self.s[idx], self.v[idx]
+        idx = np.flatnonzero(self.veh.active) if idx is None else idx
+        r, s, v = self.veh.route[idx], self.veh.s[idx], self.veh.v[idx]
         fi, fw = t.index(r, s)
         px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
         th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.line_curv, fi, fw)
-        amp, k, ph = self.lat_amp[idx], self.lat_k[idx], self.lat_ph[idx]
+        amp, k, ph = self.veh.lat_amp[idx], self.veh.lat_k[idx], self.veh.lat_ph[idx]
         arg = k * s[:, None] + ph
-        f = self.cut_share[idx]
+        f = self.veh.cut_share[idx]
         d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw)
         dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw)
         c, sn = np.cos(th), np.sin(th)
@@ -447,12 +484,12 @@ class TrafficSim:
         uy = (1.0 - kappa * d) * sn + dd * c
         return {
             "world": idx // self.cap,
-            "vid": self.vid[idx],
+            "vid": self.veh.vid[idx],
             "x": px - d * sn,
             "y": py + d * c,
             "vx": v * ux,
             "vy": v * uy,
             "psi": np.arctan2(uy, ux),
-            "length": self.length[idx],
-            "width": self.width[idx],
+            "length": self.veh.length[idx],
+            "width": self.veh.width[idx],
         }
