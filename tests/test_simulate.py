@@ -18,7 +18,7 @@ from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_
 from pipeline.sim.routes import build_network
 from pipeline.sim.config import DT, MAX_TARGETS_PER_CASE, SimConfig, split_rng
 from pipeline.sim.simulate import simulate_scenario
-from pipeline.sim.traffic import TrafficSim
+from pipeline.sim.traffic import TrafficSim, leaders
 from pipeline.tasks import PAPER_STREAM
 
 MAPS = "data/maps"
@@ -134,7 +134,7 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> Non
     worst = 0.0
     for _ in range(int(240 / DT)):
         idx, grp = sim._active_group()
-        gap = sim._interact(grp, grp)[0] if len(idx) else np.zeros(0)
+        gap = leaders(sim.tab, sim.cfg, sim.n_worlds, grp, grp)[0] if len(idx) else np.zeros(0)
         sim.step()
         s, half = sim.veh.s[idx], 0.5 * sim.veh.length[idx]
         start, end = t.cluster_start[sim.veh.route[idx]], t.cluster_end[sim.veh.route[idx]]
