@@ -32,7 +32,6 @@ preallocated arrays (no per-sample Python).
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path

@@ -129,57 +129,57 @@ def _lanes_local(maps_dir: Path, task: Task, origin_xy: np.ndarray, origin_psi: 
     return lines
 
 
-def _case_study_params(params: dict[str, Any], sweep: Sweep) -> tuple[list[Task], list[int], float, list[str]]:
+def _case_study_params(params: dict[str, Any], sweep: Sweep, source: str) -> tuple[list[Task], list[int], float, list[str]]:
     """``report.case_study``: its tasks, the snapshots to show (each in ``train.snapshots``), min travel, methods."""
     cs = get(params, "report.case_study")
     check_keys(cs, ("tasks", "after", "min_travel", "methods"), "report.case_study")
     tasks = []
     for short in get(params, "report.case_study.tasks") or ():
         if short not in sweep.stream.shorts:
-            raise ParamsError(f"params.yaml: report.case_study.tasks: {short!r} is not one of "
+            raise ParamsError(f"{source}: report.case_study.tasks: {short!r} is not one of "
                               f"{', '.join(sweep.stream.shorts)} (params.yaml stream)")
         tasks.append(sweep.stream.by_short(short))
     if not tasks:
-        raise ParamsError("params.yaml: report.case_study.tasks is empty; name at least one task (e.g. [MA, FT])")
+        raise ParamsError(f"{source}: report.case_study.tasks is empty; name at least one task (e.g. [MA, FT])")
     after = list(get(params, "report.case_study.after") or ())
     kept = set(get(params, "train.snapshots") or ())
     bad = [k for k in after if k not in kept]
     if not after or bad:
         raise ParamsError(
-            f"params.yaml: report.case_study.after {after!r}: each must be one of train.snapshots "
+            f"{source}: report.case_study.after {after!r}: each must be one of train.snapshots "
             f"{sorted(kept)!r} (the runs keep the weights after those tasks only)"
         )
     methods = get(params, "report.case_study.methods")
     runs = [*sweep.table_methods, *sweep.extra_rows]
     if not methods or any(m not in runs for m in methods):
-        raise ParamsError(f"params.yaml: report.case_study.methods {methods!r}: expected methods that the sweep runs "
+        raise ParamsError(f"{source}: report.case_study.methods {methods!r}: expected methods that the sweep runs "
                           f"at its main buffer size ({', '.join(runs)})")
     return tasks, after, float(get(params, "report.case_study.min_travel")), list(methods)
 
 
-def _case(samples_dir: Path, task: Task, travel: float) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def _case(samples_dir: Path, task: Task, travel: float, source: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The first test case of ``task`` (val file order) whose target travels at least ``travel`` m in 3 s."""
     samples = load_samples(samples_dir / "val" / f"{task.scenario}.parquet")
     moved = np.flatnonzero(np.linalg.norm(samples.tensors["target"].numpy(), axis=1) >= travel)
     if moved.size == 0:
         raise ParamsError(
-            f"params.yaml: report.case_study.min_travel {travel} m: no test case of {task.short} travels that far in 3 s"
+            f"{source}: report.case_study.min_travel {travel} m: no test case of {task.short} travels that far in 3 s"
         )
     row = int(moved[0])
     return {k: v[row : row + 1] for k, v in samples.tensors.items()}, samples.meta.row(row, named=True)
 
 
-def write_case_study(params: dict[str, Any], results: Results, path: Path) -> None:
+def write_case_study(params: dict[str, Any], results: Results, path: Path, source: str = "params.yaml") -> None:
     """Fig. 7: each case of ``report.case_study.tasks`` predicted by each method after each of ``after`` tasks
     (the runs' snapshots; seed ``sweep.seeds[0]``, buffer ``sweep.main_buffer``)."""
     sweep = results.sweep
-    tasks, after, travel, methods = _case_study_params(params, sweep)
+    tasks, after, travel, methods = _case_study_params(params, sweep, source)
     model_cfg = ModelConfig.from_params(params)
     seed = sweep.seeds[0]
     models: dict[tuple[str, int], HeatmapPredictor] = {}
     cases = []
     for task in tasks:
-        case, meta = _case(Path(get(params, "data.samples_dir")), task, travel)
+        case, meta = _case(Path(get(params, "data.samples_dir")), task, travel, source)
         panels = []
         for method in methods:
             key = RunKey(method, sweep.buffer_of(method), seed)
@@ -213,13 +213,13 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path) -> No
     figures.case_study(cases, methods, after, title, path, results.sweep.labels, sweep.stream.shorts)
 
 
-def write_figures(params: dict[str, Any], results: Results, fig_dir: Path) -> None:
+def write_figures(params: dict[str, Any], results: Results, fig_dir: Path, source: str = "params.yaml") -> None:
     """Figs. 6-9 (Fig. 5 is the tracks stage's) and the memory composition into ``fig_dir``."""
     figures.r_matrices(results, fig_dir / figures.figure_file("R_matrices"))
     figures.per_task(results, fig_dir / figures.figure_file("per_task"))
     figures.bwt_by_buffer(results, fig_dir / figures.figure_file("bwt_by_buffer"))
     figures.buffer_composition(results, fig_dir / "buffer_composition.png")
-    write_case_study(params, results, fig_dir / figures.figure_file("case_study"))
+    write_case_study(params, results, fig_dir / figures.figure_file("case_study"), source)
 
 
 # -- README -----------------------------------------------------------------------------------------
@@ -281,7 +281,7 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
         "",
         "## Figures",
         "",
-        f"**Fig. 5: the scenarios** (stage `tracks`): the training tracks over each map, coloured by speed.",
+        "**Fig. 5: the scenarios** (stage `tracks`): the training tracks over each map, coloured by speed.",
         "",
         *_tracks_grid(sweep.stream),
         "",
@@ -293,11 +293,11 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
 
 
 def aggregate(params: dict[str, Any], results: Results, train_samples: int, out: Path = REPORTS,
-              paper: dict[str, Any] | None = None) -> None:
+              paper: dict[str, Any] | None = None, source: str = "params.yaml") -> None:
     """Write every file of ``reports/`` (see the module docstring); ``paper``: data/paper_results.json."""
     confidence = float(get(params, "report.confidence"))
     if not 0.0 < confidence < 1.0 or math.isnan(confidence):
-        raise ParamsError(f"params.yaml: report.confidence must be in (0, 1), got {confidence!r}")
+        raise ParamsError(f"{source}: report.confidence must be in (0, 1), got {confidence!r}")
     write_json(out / "metrics.json", metrics_json(results))
     write_json(out / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": confidence,
                                     "data": data_counts(results)})
@@ -306,6 +306,6 @@ def aggregate(params: dict[str, Any], results: Results, train_samples: int, out:
     with atomic_path(out / MEMORY_FILE) as tmp:
         results.composition.write_csv(tmp)  # runs in the sweep's order, tasks in stream order
     write_plots(results, out / "plots")
-    write_figures(params, results, out / "figures")
+    write_figures(params, results, out / "figures", source)
     with atomic_path(out / "README.md") as tmp:
         tmp.write_text(readme(results, params, train_samples, confidence, paper))

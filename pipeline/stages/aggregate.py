@@ -28,14 +28,14 @@ def main(
 ) -> None:
     """Aggregate the runs over seeds into tables, figures, plots and reports/README.md."""
     p = load_params(params)
-    sweep = Sweep.from_params(p)
+    sweep = Sweep.from_params(p, str(params))
     console = Console()
     with console.status(f"reading {len(sweep.runs())} runs"):
         results = load_results(sweep)
     train_samples = sum(results.train_samples.values())
     paper = load_paper(PAPER_FILE)
     with console.status("writing tables, plots and figures"):
-        aggregate(p, results, train_samples, out, paper)
+        aggregate(p, results, train_samples, out, paper, source=str(params))
     console.print(f"{len(sweep.runs())} runs over {len(sweep.seeds)} seeds -> {out}/ (README.md, metrics.json, plots/, figures/)")
 
 

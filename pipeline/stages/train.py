@@ -69,7 +69,7 @@ def main(
     task_stream = Stream.from_params(p, str(params))
     stream = load_stream(Path(get(p, "data.samples_dir")), task_stream, tasks)
     in_channels = stream[0].train["raster"].shape[1]
-    model_cfg.check_raster(*stream[0].train["raster"].shape[2:])
+    model_cfg.check_raster(*stream[0].train["raster"].shape[2:], source=str(params))
     out_dir = out if out is not None else run_dir(check_runs_dir(p, str(params)), method, buffer_size, seed)
     n_parameters = count_parameters(HeatmapPredictor(model_cfg, in_channels))
     Console().print(f"HeatmapPredictor: {n_parameters:,} parameters, {in_channels} raster channels", highlight=False)

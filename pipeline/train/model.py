@@ -102,11 +102,11 @@ class ModelConfig:
                 f"params.yaml: model.groups ({self.groups}) must divide model.channels ({self.channels})"
             )
 
-    def check_raster(self, height: int, width: int) -> None:
+    def check_raster(self, height: int, width: int, source: str = "params.yaml") -> None:
         """Each of the ``depth`` stride-2 levels needs at least one pixel of a ``height`` x ``width`` raster."""
         if min(height, width) < 2**self.depth:
             raise ParamsError(
-                f"params.yaml: model.depth {self.depth} halves the {height} x {width} raster (preprocess."
+                f"{source}: model.depth {self.depth} halves the {height} x {width} raster (preprocess."
                 f"raster_resolution) below one pixel; expected depth <= {max(1, min(height, width).bit_length() - 1)}"
             )
 
