@@ -34,8 +34,8 @@ SHORTS = [t.short for t in PAPER_STREAM.tasks]
 
 def sweep(tmp_path: Path, seeds: tuple[int, ...] = (0, 1, 2)) -> Sweep:
     return Sweep(seeds=seeds, main_buffer=10, methods=("der", "h2c"), buffer_sizes=(10, 20), extra_methods=("er",),
-                 runs_dir=tmp_path / "runs", labels={m: m.upper() for m in ("vanilla", "der", "h2c", "er", "joint", "cv")},
-                 metrics=declared())
+                 runs_dir=tmp_path / "runs", memory_free=("vanilla", "joint", "lwf"),
+                 labels={m: m.upper() for m in ("vanilla", "der", "h2c", "er", "joint", "lwf", "cv")}, metrics=declared())
 
 
 def matrix(diag: float, forget: float) -> np.ndarray:
@@ -130,7 +130,7 @@ def test_best_is_marked_and_significance_only_when_beyond_noise(tmp_path: Path) 
     write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
     table = group_table(FDE, load_results(sw).values, sw, 0.95)
     main, extra, refs = table.sections
-    assert [r.method for r in main] == ["vanilla", "der", "h2c", "joint"] and [r.method for r in extra] == ["er"]
+    assert [r.method for r in main] == ["vanilla", "der", "h2c", "joint"] and [r.method for r in extra] == ["er", "lwf"]
     assert [r.method for r in refs] == ["cv"]
     h2c = next(r for r in main if r.method == "h2c")
     bwt_cols = [j for j, c in enumerate(table.columns) if c.endswith("BWT")]

@@ -131,6 +131,11 @@ def test_claims_say_within_seed_noise_only_where_the_interval_holds_zero(tmp_pat
     r = load_results(clear)
     replay = next(b for b in claims(r.values, clear, 0.95, r.composition) if "**Replay**" in b)
     assert "H2C's is the lowest; against DER's, the runner-up, beyond seed noise" in replay
+    # a memory-free extra row (LwF: forgets 0.1 m per task of age, against Vanilla's 0.5) is read at bs0 and set
+    # against Vanilla too
+    lwf = next(b for b in claims(r.values, clear, 0.95, r.composition) if b.startswith("- **LWF**"))
+    assert "(an extra row; Group IV, no memory)" in lwf and "against Vanilla's" in lwf
+    assert "LWF − Vanilla" in lwf and "beyond seed noise" in lwf
     noisy = sweep(tmp_path / "noisy")
     write_all(noisy, {"vanilla": 0.5, "der": 0.1, "h2c": 0.1, "joint": 0.0, "er": 0.4}, noise=0.3)
     r = load_results(noisy)

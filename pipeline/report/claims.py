@@ -179,21 +179,28 @@ def _by_buffer(values: pl.DataFrame, sweep: Sweep, confidence: float) -> str:
 
 
 def _extra(values: pl.DataFrame, sweep: Sweep, confidence: float) -> list[str]:
+    """One bullet per extra row: against the best main row and Joint (FDE-AVG); a memory-free one also against
+    Vanilla, the other method without memory."""
     group, out = list(sweep.stream.groups)[-1], []
     for extra in sweep.extra_rows:
-        parts = []
+        parts, buffer = [], sweep.buffer_of(extra)
         for metric in ("fde_avg", "fde_bwt"):
-            e = seeds(values, extra, sweep.main_buffer, group, metric)
+            e = seeds(values, extra, buffer, group, metric)
             best, b = _ranked(values, sweep.methods, sweep.main_buffer, group, metric)[0]
             text = (f"{_name(metric)} {_with_unit(_mean(e), metric)} against {sweep.label(best)}'s "
                     f"{_num(_mean(b), metric)} (the lowest of the main rows): "
                     + noise(paired(b, e, confidence), metric, confidence, f"{sweep.label(extra)} − {sweep.label(best)}"))
+            if extra in sweep.memory_free:
+                v = seeds(values, "vanilla", 0, group, metric)
+                text += (f"; against Vanilla's {_num(_mean(v), metric)}: "
+                         + noise(paired(v, e, confidence), metric, confidence, f"{sweep.label(extra)} − Vanilla"))
             if metric == "fde_avg":
                 j = seeds(values, "joint", 0, group, metric)
                 text += (f"; against Joint's {_num(_mean(j), metric)}: "
                          + noise(paired(j, e, confidence), metric, confidence, f"{sweep.label(extra)} − Joint"))
             parts.append(text)
-        out.append(f"**{sweep.label(extra)}** (an extra row; Group {group}, buffer {sweep.main_buffer}): " + ". ".join(parts) + ".")
+        where = "no memory" if extra in sweep.memory_free else f"buffer {sweep.main_buffer}"
+        out.append(f"**{sweep.label(extra)}** (an extra row; Group {group}, {where}): " + ". ".join(parts) + ".")
     return out
 
 
