@@ -18,7 +18,7 @@ stages:
         - pipeline/runenv.py
         - ${data.maps_dir}/${key}.osm
       params:
-        - stream.${key}
+        - stream.${key}.short
         - data.maps_dir
         - simulate
       outs:
@@ -61,7 +61,7 @@ stages:
         - ${data.raw_root}/val/${key}_val.csv
         - ${data.maps_dir}/${key}.osm
       params:
-        - stream.${key}
+        - stream.${key}.short
         - data.raw_root
         - data.maps_dir
         - data.samples_dir

@@ -1,15 +1,16 @@
 # All knobs of the pipeline. Each DVC stage declares exactly the keys it reads.
-# The task stream T1..Tn in order (the paper's Table I): scenario -> its short name and kind. DVC makes one
-# simulate/tracks/preprocess stage per entry; reorder, remove or add scenarios here (README, "Another task stream").
+# The task stream (the paper's Table I): scenario -> its position T<task>, short name and kind. DVC makes one
+# simulate/tracks/preprocess stage per entry; reorder (renumber `task`), remove or add scenarios here (README,
+# "Another task stream").
 stream:
-  DR_USA_Intersection_MA: {short: MA, kind: intersection}
-  DR_USA_Roundabout_FT: {short: FT, kind: roundabout}
-  DR_CHN_Roundabout_LN: {short: LN, kind: roundabout}
-  DR_CHN_Merging_ZS2: {short: ZS2, kind: merging}
-  DR_DEU_Roundabout_OF: {short: OF, kind: roundabout}
-  DR_USA_Intersection_EP0: {short: EP0, kind: intersection}
-  DR_USA_Intersection_GL: {short: GL, kind: intersection}
-  DR_CHN_Merging_ZS0: {short: ZS0, kind: merging}
+  DR_USA_Intersection_MA: {task: 1, short: MA, kind: intersection}
+  DR_USA_Roundabout_FT: {task: 2, short: FT, kind: roundabout}
+  DR_CHN_Roundabout_LN: {task: 3, short: LN, kind: roundabout}
+  DR_CHN_Merging_ZS2: {task: 4, short: ZS2, kind: merging}
+  DR_DEU_Roundabout_OF: {task: 5, short: OF, kind: roundabout}
+  DR_USA_Intersection_EP0: {task: 6, short: EP0, kind: intersection}
+  DR_USA_Intersection_GL: {task: 7, short: GL, kind: intersection}
+  DR_CHN_Merging_ZS0: {task: 8, short: ZS0, kind: merging}
 # Groups (Tables II-III): the number of leading tasks each spans, or their short names (a prefix of the stream).
 groups: {I: 5, II: 6, III: 7, IV: 8}
 

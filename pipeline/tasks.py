@@ -1,7 +1,9 @@
 """The task stream and its groups, as params.yaml ``stream`` and ``groups`` give them.
 
-``stream`` maps each scenario, in stream order (T1, T2, ...), to its short name and kind; DVC makes
-one simulate/tracks/preprocess stage per entry (``foreach``). ``groups`` maps each group name to the
+``stream`` maps each scenario to its position in the stream (``task``: 1 for T1, 2 for T2, ...), its
+short name and its kind; DVC makes one simulate/tracks/preprocess stage per entry (``foreach``). The
+order is the ``task`` numbers, not the mapping's order: DVC compares params as unordered mappings, so a
+reorder must change values to rerun the stages that depend on the order. ``groups`` maps each group name to the
 number of tasks it spans from the start of the stream (a prefix length) or to the list of its tasks'
 short names, which must then be a prefix of the stream: the groups are prefixes, so that one
 sequential run yields every group's summaries. :data:`PAPER_STREAM` is the paper's (Table I, Groups
@@ -78,7 +80,7 @@ class Stream:
         return max(self.groups, key=self.groups.__getitem__)
 
     def to_json(self) -> dict[str, Any]:
-        return {"stream": {t.scenario: {"short": t.short, "kind": t.kind} for t in self.tasks},
+        return {"stream": {t.scenario: {"task": t.index + 1, "short": t.short, "kind": t.kind} for t in self.tasks},
                 "groups": dict(self.groups)}
 
     @classmethod
@@ -87,27 +89,38 @@ class Stream:
 
     @classmethod
     def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Stream:
-        """params ``stream`` and ``groups``, checked: each scenario once with a unique short name and a known kind;
-        each group a prefix (a length in 1..n, or the short names of the first tasks), the sizes distinct."""
+        """params ``stream`` and ``groups``, checked: each scenario once with its position ``task`` (the positions
+        are 1..n), a unique short name and a known kind; each group a prefix (a length in 1..n, or the short names
+        of the first tasks), the sizes distinct."""
         from pipeline.params import ParamsError, check_keys, get
 
         section = get(params, "stream", source)
         if not isinstance(section, dict) or not section:
             raise ParamsError(f"{source}: stream is {clip(section)}; expected a mapping of scenario -> "
-                              "{short: <name>, kind: <intersection|roundabout|merging>}, in stream order")
-        tasks = []
-        for i, (scenario, entry) in enumerate(section.items()):
+                              "{task: <position 1..n>, short: <name>, kind: <intersection|roundabout|merging>}")
+        tasks, positions = [], []
+        for scenario, entry in section.items():
             where = f"stream.{clip(scenario)}"
             if not isinstance(scenario, str) or not scenario.replace("_", "").isalnum():
                 raise ParamsError(f"{source}: {where}: expected a scenario name (letters, digits and _), the stem of its "
                                   "map <data.maps_dir>/<scenario>.osm")
-            check_keys(entry, ("short", "kind"), where, source)
+            check_keys(entry, ("task", "short", "kind"), where, source)
+            position = get(params, f"stream.{scenario}.task", source)
             short, kind = get(params, f"stream.{scenario}.short", source), get(params, f"stream.{scenario}.kind", source)
+            if not isinstance(position, int) or isinstance(position, bool) or not 1 <= position <= len(section):
+                raise ParamsError(f"{source}: {where}.task is {clip(position)}; expected the scenario's position in the "
+                                  f"stream, 1..{len(section)}")
             if not isinstance(short, str) or not short.isalnum():
                 raise ParamsError(f"{source}: {where}.short is {clip(short)}; expected a short name (letters and digits)")
             if kind not in KINDS:
                 raise ParamsError(f"{source}: {where}.kind is {clip(kind)}; expected one of {', '.join(KINDS)}")
-            tasks.append(Task(i, short, scenario, kind))
+            tasks.append((position, short, scenario, kind))
+            positions.append(position)
+        twice = sorted({p for p in positions if positions.count(p) > 1})
+        if twice:
+            raise ParamsError(f"{source}: stream: two scenarios are task {twice[0]}; expected positions 1..{len(section)}, "
+                              "each once")
+        tasks = [Task(p - 1, short, scenario, kind) for p, short, scenario, kind in sorted(tasks)]
         shorts = [t.short for t in tasks]
         twice = sorted({s for s in shorts if shorts.count(s) > 1})
         if twice:
@@ -136,17 +149,21 @@ class Stream:
         return cls(tuple(tasks), dict(sorted(groups.items(), key=lambda kv: kv[1])))
 
 
-def stream_entry(params: dict[str, Any], scenario: str, source: str = "params.yaml") -> Task:
-    """The task of ``scenario`` from its own entry ``stream.<scenario>`` only (what a per-scenario stage declares);
-    its index is unknown there (-1). An absent scenario is named with the stream's scenarios."""
+def stream_short(params: dict[str, Any], scenario: str, source: str = "params.yaml") -> str:
+    """The short name of ``scenario``, from ``stream.<scenario>.short`` only (what a per-scenario stage declares: its
+    data do not depend on the scenario's position). An absent scenario is named with the stream's scenarios."""
     from pipeline.params import ParamsError
 
     section = params.get("stream")
     if not isinstance(section, dict) or scenario not in section:
         known = ", ".join(map(str, section)) if isinstance(section, dict) else "none"
         raise ParamsError(f"{source}: scenario {scenario!r} is not in stream (it has: {known})")
-    task = Stream.from_params({"stream": {scenario: section[scenario]}, "groups": {"all": 1}}, source).tasks[0]
-    return Task(-1, task.short, task.scenario, task.kind)
+    entry = section[scenario]
+    short = entry.get("short") if isinstance(entry, dict) else None
+    if not isinstance(short, str) or not short.isalnum():
+        raise ParamsError(f"{source}: stream.{scenario}.short is {clip(short)}; expected a short name (letters and "
+                          "digits)")
+    return short
 
 
 #: The paper's stream T1..T8 (Table I order) and its Groups I-IV: params.yaml's default.

@@ -130,9 +130,9 @@ def test_a_name_taken_by_a_built_in_method_is_refused(plugin_path: Path) -> None
 
 
 def test_a_stream_is_data_in_any_order_with_groups_as_lengths_or_prefixes() -> None:
-    params = {"stream": {t.scenario: {"short": t.short, "kind": t.kind} for t in reversed(PAPER_STREAM.tasks)},
+    params = {"stream": {t.scenario: {"task": 8 - t.index, "short": t.short, "kind": t.kind} for t in PAPER_STREAM.tasks},
               "groups": {"first": ["ZS0", "GL"], "all": 8}}
-    stream = Stream.from_params(params)
+    stream = Stream.from_params(params)  # the positions, not the mapping's order, make the order
     assert stream.shorts[:2] == ("ZS0", "GL") and [t.index for t in stream.tasks] == list(range(8))
     assert stream.groups == {"first": 2, "all": 8} and Stream.from_json(stream.to_json()) == stream
     assert Stream.from_params(PAPER_STREAM.to_json()) == PAPER_STREAM
@@ -142,3 +142,6 @@ def test_a_stream_is_data_in_any_order_with_groups_as_lengths_or_prefixes() -> N
         Stream.from_params({**params, "groups": {"big": 9}})
     with pytest.raises(ParamsError, match=r"two groups span the same tasks"):
         Stream.from_params({**params, "groups": {"a": 2, "b": ["ZS0", "GL"]}})
+    twice = {**params["stream"], "DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "intersection"}}
+    with pytest.raises(ParamsError, match=r"stream: two scenarios are task 1; expected positions 1..8, each once"):
+        Stream.from_params({**params, "stream": twice})

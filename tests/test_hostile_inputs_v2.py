@@ -364,13 +364,15 @@ def test_a_model_deeper_than_the_raster_and_a_negative_buffer_are_named(tmp_path
 
 
 @pytest.mark.parametrize(("value", "expected"), [
-    ({"../DR_USA_Intersection_MA": {"short": "MA", "kind": "intersection"}},
+    ({"../DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "intersection"}},
      "stream.'../DR_USA_Intersection_MA': expected a scenario name (letters, digits and _)"),
-    ({"DR_USA_Intersection_MA": {"short": "MA", "kind": "intersection"},
-      "DR_USA_Roundabout_FT": {"short": "MA", "kind": "roundabout"}},
+    ({"DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "intersection"},
+      "DR_USA_Roundabout_FT": {"task": 2, "short": "MA", "kind": "roundabout"}},
      "stream: the short name MA is given to two scenarios"),
-    ({"DR_USA_Intersection_MA": {"short": "MA", "kind": "crossing"}}, "stream.'DR_USA_Intersection_MA'.kind is "
+    ({"DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "crossing"}}, "stream.'DR_USA_Intersection_MA'.kind is "
      "'crossing'; expected one of intersection, roundabout, merging"),
+    ({"DR_USA_Intersection_MA": {"task": 2, "short": "MA", "kind": "intersection"}},
+     "stream.'DR_USA_Intersection_MA'.task is 2; expected the scenario's position in the stream, 1..1"),
 ])
 def test_a_stream_entry_as_a_path_a_short_name_twice_or_an_unknown_kind_is_refused(tmp_path: Path, value,
                                                                                   expected: str) -> None:
@@ -386,7 +388,7 @@ def test_a_scenario_twice_in_the_stream_is_refused(tmp_path: Path) -> None:
     from pipeline.params import ParamsError, load_params
 
     text = (ROOT / "params.yaml").read_text()
-    line = "  DR_USA_Intersection_MA: {short: MA, kind: intersection}\n"
+    line = "  DR_USA_Intersection_MA: {task: 1, short: MA, kind: intersection}\n"
     path = tmp_path / "twice.yaml"
     path.write_text(text.replace(line, line + line.replace("MA}", "MA2}").replace("short: MA", "short: MA2"), 1))
     with pytest.raises(ParamsError, match=r"twice.yaml: not valid YAML: line \d+, column 3: duplicate key "

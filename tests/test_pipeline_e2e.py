@@ -46,7 +46,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for scenario in SCENARIOS:
         shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
-    params["stream"] = {s: params["stream"][s] for s in SCENARIOS}
+    params["stream"] = {s: {**params["stream"][s], "task": i + 1} for i, s in enumerate(SCENARIOS)}
     params["groups"] = {"I": 1, "II": 2}
     params["simulate"]["profile"] = "tiny"
     params["simulate"]["profiles"]["tiny"] = {

@@ -108,7 +108,7 @@ def tiny_params_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("runenv")
     full = yaml.safe_load((ROOT / "params.yaml").read_text())
     params = tiny_params(yaml.safe_load((ROOT / "params.yaml").read_text()))
-    params["stream"] = {s: full["stream"][s] for s in SCENARIOS}  # ZS0 is not in the tiny stream
+    params["stream"] = {s: {**full["stream"][s], "task": i + 1} for i, s in enumerate(SCENARIOS)}  # ZS0: not in tiny
     params["groups"], params["train"]["snapshots"] = {"I": 1, "II": 2}, [1]
     shorts = [full["stream"][s]["short"] for s in SCENARIOS]
     params["simulate"]["profiles"]["tiny"] = {"train_samples": dict.fromkeys(shorts, 24),

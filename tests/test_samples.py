@@ -212,7 +212,7 @@ def test_stage_end_to_end_with_real_map(tmp_path: Path) -> None:
         "data": {"raw_root": str(raw), "maps_dir": str(Path(__file__).parents[1] / "data" / "maps"),
                  "samples_dir": str(tmp_path / "samples")},
         "preprocess": {**PRE, "raster_resolution": 1.0},
-        "stream": {scenario: {"short": "LN", "kind": "roundabout"}},
+        "stream": {scenario: {"task": 1, "short": "LN", "kind": "roundabout"}},
     }))
     app = typer.Typer()
     app.command()(preprocess.main)

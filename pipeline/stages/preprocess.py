@@ -32,7 +32,7 @@ from pipeline.params import check_data_section, get, load_params
 from pipeline.progress import progress_bar
 from pipeline.data.raster import N_CHANNELS, crop_patches, rasterise_map
 from pipeline.data.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
-from pipeline.tasks import stream_entry
+from pipeline.tasks import stream_short
 
 #: Track positions may lie this far (m) outside the map's lanelets (bounding box) before a file is refused.
 MAP_MARGIN_M = 200.0
@@ -86,7 +86,7 @@ def main(
     p = load_params(params)
     check_data_section(p, str(params))
     PreprocessConfig.from_params(get(p, "preprocess", str(params)), str(params))
-    stream_entry(p, scenario, str(params))
+    stream_short(p, scenario, str(params))
     if split is not None and split not in SPLITS:
         raise ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
     preprocess_scenario(

@@ -30,7 +30,7 @@ from pipeline.progress import progress_bar
 from pipeline.sim.output import claim_out_dir
 from pipeline.sim.config import SimConfig
 from pipeline.sim.simulate import simulate_scenario
-from pipeline.tasks import Stream, stream_entry
+from pipeline.tasks import Stream, stream_short
 
 #: The stage's own keys of the ``simulate`` section (the rest are :class:`SimConfig` fields).
 STAGE_KEYS: tuple[str, ...] = ("out_dir", "seed", "profile", "profiles")
@@ -67,9 +67,11 @@ def main(
                               "count per task short name")
     console = Console()
     # one scenario reads its own stream entry only (what its DVC stage declares); all: the whole stream
-    tasks = [stream_entry(p, scenario, source)] if scenario else list(Stream.from_params(p, source).tasks)
-    scenarios = [t.scenario for t in tasks]
-    shorts = {t.scenario: t.short for t in tasks}
+    if scenario:
+        shorts = {scenario: stream_short(p, scenario, source)}
+    else:
+        shorts = {t.scenario: t.short for t in Stream.from_params(p, source).tasks}
+    scenarios = list(shorts)
     configs = {sc: SimConfig.from_params(section, source, shorts[sc]) for sc in scenarios}
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written
     claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")])

@@ -19,10 +19,10 @@ from rich.console import Console
 from pipeline.data.interaction import read_tracks
 from pipeline.data.maps import load_scenario_map
 from pipeline.errors import clean_errors
-from pipeline.params import check_data_section, get, load_params
+from pipeline.params import ParamsError, check_data_section, get, load_params
 from pipeline.progress import progress_bar
 from pipeline.report.tracks import figure_title, tracks_figure
-from pipeline.tasks import Stream, stream_entry
+from pipeline.tasks import Stream
 
 OUT_DIR = Path("reports/tracks")
 
@@ -40,8 +40,12 @@ def main(
     raw_root, maps_dir = Path(get(p, "data.raw_root", source)), Path(get(p, "data.maps_dir", source))
     stream = Stream.from_params(p, source)
     scenarios = [scenario] if scenario else list(stream.scenarios)
-    tasks = {sc: stream_entry(p, sc, source) for sc in scenarios}  # a scenario outside the stream: named
-    titles = {sc: figure_title(sc, stream) for sc in tasks}
+    for sc in scenarios:
+        try:
+            stream.by_scenario(sc)
+        except KeyError as exc:
+            raise ParamsError(f"{source}: --scenario: {exc.args[0]}") from None
+    titles = {sc: figure_title(sc, stream) for sc in scenarios}
     console = Console()
     with progress_bar(console=console, transient=True) as progress:
         bar = progress.add_task("track figures", total=len(scenarios))
