@@ -351,3 +351,13 @@ def test_train_params_errors_name_the_key(tmp_path: Path) -> None:
         TrainConfig.from_params({**params, "train": {**protocol, "batch_size": 0}}, "vanilla")
     with pytest.raises(ValueError, match=r"train.device 'gpu0'"):
         Run("der", 0, 4, fake_stream(1), dataclasses.replace(CFG, device="gpu0"), tmp_path, lambda: HeatmapPredictor(MODEL, C))
+
+
+def test_joint_has_no_backward_transfer_even_when_its_groups_fill_every_row(tmp_path: Path) -> None:
+    """Groups of 1 and 2 tasks: Joint trains a fresh model per group and fills both rows, yet has no BWT."""
+    cfg = dataclasses.replace(CFG, settings={})
+    summary = Run("joint", 0, 0, fake_stream(2), cfg, tmp_path, lambda: HeatmapPredictor(MODEL, C), progress=False,
+                  groups={"I": 1, "II": 2}).execute()
+    assert summary["rows_done"] == [0, 1] and summary["R_FDE"][0][0] is not None
+    assert all(v is None for g in summary["groups"].values() for k, v in g.items() if k.endswith("_bwt"))
+    assert summary["groups"]["II"]["fde_avg"] is not None

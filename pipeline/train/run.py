@@ -22,7 +22,8 @@ Joint (``method="joint"``) is a run mode: for each group size N (the groups of
 run's groups (params ``groups``) that fit in the stream, plus the full stream), a fresh Vanilla
 learner (same seeded initialisation) makes one pass over the shuffled union of tasks 1..N's
 training sets and is evaluated on their N test sets; only row N of the matrices is filled
-(other rows are ``null`` in metrics.json), and Joint's BWT is ``null`` (it has no diagonal).
+(other rows are ``null`` in metrics.json), and Joint's BWT is ``null`` (it learns each group's tasks at once; with
+groups of one task each its rows would all be filled, and a BWT from them would mean nothing).
 
 Run directory (``runs/<method>/bs<buffer>/seed<seed>/`` by default), all files atomic:
 
@@ -646,6 +647,8 @@ class Run:
         done_groups = {name: size for name, size in self.groups.items() if size - 1 in rows}
         R = {name: m.numpy() for name, m in self.R.items()}
         groups = metrics.group_summary(R, done_groups) if done_groups else {}
+        if get_method(self.method).joint:  # Joint learns each group's tasks at once: it has no backward transfer
+            groups = {g: {k: (float("nan") if k.endswith("_bwt") else v) for k, v in s.items()} for g, s in groups.items()}
         summary = {
             "method": self.method,
             "seed": self.seed,
