@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from test_report import write_reports
 from test_run import CFG, MODEL, C, fake_stream
 from tiny_pipeline import tiny_settings
 from typer.testing import CliRunner
@@ -17,7 +18,6 @@ from pipeline import metric as metric_registry
 from pipeline.io import write_json
 from pipeline.metric import Metric, declared
 from pipeline.params import ParamsError
-from pipeline.report.aggregate import metrics_json
 from pipeline.report.cli import app
 from pipeline.report.results import REFERENCE_LABELS, Sweep, load_results
 from pipeline.tasks import PAPER_STREAM, Stream
@@ -55,12 +55,7 @@ def test_a_declared_metric_reaches_the_runs_the_reports_and_the_tables(tmp_path:
     assert reference["cv"]["MA"]["fde_x2"] == pytest.approx(2 * reference["cv"]["MA"]["fde"])
     write_json(sweep.runs_dir / "reference" / "metrics.json",
                {"tasks": list(stream.shorts), "train_samples": {"MA": 12, "FT": 12}, "predictors": reference})
-    results = load_results(sweep)
-    reports = tmp_path / "reports"
-    reports.mkdir()
-    results.values.write_csv(reports / "runs.csv")
-    write_json(reports / "metrics.json", metrics_json(results))
-    write_json(reports / "sweep.json", {**sweep.to_json(), "train_samples": 24, "confidence": 0.95})
+    reports = write_reports(load_results(sweep), tmp_path / "reports", 24)
     saved = json.loads((reports / "metrics.json").read_text())
     assert saved["groups"]["II"]["der"]["fde_x2_avg"]["n"] == 2 and "fde_x2_bwt" in saved["buffer_sizes"]["der"]["bs4"]
     out = CliRunner().invoke(app, ["tables", "--reports", str(reports), "-f", "markdown"])

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from pipeline.io import write_json
 from pipeline.report.cli import app
-from pipeline.report.results import MissingRunError, RunKey, Sweep, load_results
+from pipeline.report.results import MissingRunError, Results, RunKey, Sweep, load_results
 from pipeline.report.tables import beyond_noise, buffer_table, group_table, summarise, to_csv, to_latex, to_markdown
 from pipeline.report.aggregate import metrics_json, write_plots
 from pipeline.tasks import PAPER_STREAM
@@ -212,18 +212,20 @@ def test_plots_are_tidy_csvs(tmp_path: Path) -> None:
 
 
 # -- CLI --------------------------------------------------------------------------------------------
-def _reports(tmp_path: Path) -> Path:
-    from pipeline.report.aggregate import metrics_json as mj
+def write_reports(results: Results, reports: Path, train_samples: int) -> Path:
+    """The files of ``reports/`` that `h2c-report tables` reads (runs.csv, metrics.json, sweep.json), as aggregate
+    writes them."""
+    reports.mkdir()
+    results.values.write_csv(reports / "runs.csv")
+    write_json(reports / "metrics.json", metrics_json(results))
+    write_json(reports / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": 0.95})
+    return reports
 
+
+def _reports(tmp_path: Path) -> Path:
     sw = sweep(tmp_path)
     write_all(sw, {"vanilla": 0.5, "der": 0.3, "h2c": 0.05, "joint": 0.0, "er": 0.4}, noise=0.01)
-    res = load_results(sw)
-    reports = tmp_path / "reports"
-    reports.mkdir()
-    res.values.write_csv(reports / "runs.csv")
-    write_json(reports / "metrics.json", mj(res))
-    write_json(reports / "sweep.json", {**sw.to_json(), "train_samples": 800, "confidence": 0.95})
-    return reports
+    return write_reports(load_results(sw), tmp_path / "reports", 800)
 
 
 def test_h2c_report_tables_formats(tmp_path: Path) -> None:

@@ -441,7 +441,7 @@ def diff(a_rev: str = typer.Argument(..., help="Old git revision (e.g. HEAD~1)."
                 console.print(table)
     console.print(f"{changed} cell(s) changed" if changed else "no change")
     if changed:
-        _noise_verdict(a_rev, b_rev, families, params, console)
+        _noise_verdict(a_rev, b_rev, families, params, console, label)
 
 
 def _labels(path: Path = Path("reports/sweep.json")) -> Callable[[str], str]:
@@ -454,7 +454,8 @@ def _labels(path: Path = Path("reports/sweep.json")) -> Callable[[str], str]:
     return lambda method: str(labels.get(method, method))
 
 
-def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params: Path, console: Console) -> None:
+def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params: Path, console: Console,
+                   label: Callable[[str], str]) -> None:
     from pipeline.params import get, load_params
     from pipeline.report.seed_diff import seed_diffs, verdict
 
@@ -467,7 +468,7 @@ def _noise_verdict(a_rev: str, b_rev: Optional[str], families: list[str], params
     for column in ("group", "method", "buffer", "metric", "seeds", "mean Δ", "interval", "verdict"):
         table.add_column(column)
     for d in sorted(diffs, key=lambda d: (d.group, d.method, d.buffer, d.metric)):
-        table.add_row(d.group, _labels()(d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
+        table.add_row(d.group, label(d.method), str(d.buffer), d.metric, str(d.n), f"{d.mean:+.3f}",
                       f"±{d.half:.3f}" if d.n >= 2 else "–",
                       "[red]beyond seed noise[/]" if d.beyond_noise else "within seed noise")
     if diffs:
