@@ -15,6 +15,7 @@ stages:
         - pipeline/data/maps.py
         - pipeline/data/interaction.py
         - pipeline/stages/simulate.py
+        - pipeline/tasks.py
         - pipeline/runenv.py
         - ${data.maps_dir}/${key}.osm
       params:
@@ -35,6 +36,7 @@ stages:
         - pipeline/sim/quality.py
         - pipeline/sim/routes.py
         - pipeline/stages/tracks.py
+        - pipeline/tasks.py
         - ${data.maps_dir}/${key}.osm
         - ${data.raw_root}/train/${key}_train.csv
       params:
@@ -56,6 +58,7 @@ stages:
         - pipeline/data/frames.py
         - pipeline/data/maps.py
         - pipeline/stages/preprocess.py
+        - pipeline/tasks.py
         - pipeline/runenv.py
         - ${data.raw_root}/train/${key}_train.csv
         - ${data.raw_root}/val/${key}_val.csv
@@ -77,6 +80,8 @@ stages:
       - pipeline/train/metrics.py
       - pipeline/data/loader.py
       - pipeline/stages/reference.py
+      - pipeline/tasks.py
+      - pipeline/metric.py
       - pipeline/runenv.py
       - ${data.samples_dir}/val
       - ${data.samples_dir}/train
@@ -102,6 +107,8 @@ stages:
       - pipeline/train/learners
       - pipeline/data/loader.py
       - pipeline/stages/train.py
+      - pipeline/tasks.py
+      - pipeline/metric.py
       - pipeline/runenv.py
       - ${data.samples_dir}/train
       - ${data.samples_dir}/val
@@ -184,6 +191,8 @@ stages:
       - pipeline/report/aggregate.py
       - pipeline/train/model.py
       - pipeline/stages/aggregate.py
+      - pipeline/tasks.py
+      - pipeline/metric.py
       - data/paper_results.json
       - ${data.maps_dir}
       - ${train.runs_dir}
