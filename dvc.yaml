@@ -65,9 +65,7 @@ stages:
         - ${data.maps_dir}/${key}.osm
       params:
         - stream.${key}.short
-        - data.raw_root
-        - data.maps_dir
-        - data.samples_dir
+        - data
         - preprocess
       outs:
         - ${data.samples_dir}/train/${key}.parquet
@@ -142,7 +140,6 @@ stages:
       - data.samples_dir
       - model
       - train
-      - sweep.main_buffer
       - methods.${item.method}
     metrics:
       - ${train.runs_dir}/${item.method}/bs${sweep.main_buffer}/seed${item.seed}/metrics.json:

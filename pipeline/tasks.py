@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import BeforeValidator
 
 from pipeline.errors import clip
+from pipeline.params import Number, Section
 
 #: Scenario kinds of the INTERACTION dataset's maps.
 KINDS: tuple[str, ...] = ("intersection", "roundabout", "merging")
@@ -27,6 +30,22 @@ INTERACTION_SCENARIOS: tuple[str, ...] = (
     "DR_USA_Roundabout_EP", "DR_USA_Roundabout_FT", "DR_USA_Roundabout_SR",
     "DR_Intersection_CM", "DR_LaneChange_ET0", "DR_LaneChange_ET1", "DR_Merging_TR0", "DR_Merging_TR1", "DR_Roundabout_RW",
 )
+
+
+def _short_name(value: Any) -> str:
+    from pipeline.params import problem
+
+    if not isinstance(value, str) or not value.isalnum():
+        raise problem("expected a short name (letters and digits)")
+    return value
+
+
+class StreamEntry(Section):
+    """``stream.<SCENARIO>``: the scenario's position in the stream (T<task>), its short name and its kind."""
+
+    task: Number(integer=True, low=1)  # 1 for T1, ...; at most the stream's length
+    short: Annotated[str, BeforeValidator(_short_name)]  # MA, FT, ... (tables, params keyed by task)
+    kind: Literal[KINDS]  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
@@ -88,65 +107,66 @@ class Stream:
         return cls.from_params(data, "reports/sweep.json")
 
     @classmethod
-    def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Stream:
-        """params ``stream`` and ``groups``, checked: each scenario once with its position ``task`` (the positions
-        are 1..n), a unique short name and a known kind; each group a prefix (a length in 1..n, or the short names
-        of the first tasks), the sizes distinct."""
-        from pipeline.params import ParamsError, check_keys, get
+    def from_params(cls, params: dict[str, Any], source: str = "params.yaml", *, groups: bool = True) -> Stream:
+        """params ``stream`` (and ``groups``, unless ``groups`` is False: a stage that declares only ``stream``),
+        checked: each scenario once with its position ``task`` (the positions are 1..n), a unique short name and
+        a known kind (:class:`StreamEntry`); each group a prefix (a length in 1..n, or the short names of the first
+        tasks), the sizes distinct."""
+        from pipeline.params import ParamsError, get, key_part, parse_value
 
         section = get(params, "stream", source)
         if not isinstance(section, dict) or not section:
             raise ParamsError(f"{source}: stream is {clip(section)}; expected a mapping of scenario -> "
                               "{task: <position 1..n>, short: <name>, kind: <intersection|roundabout|merging>}")
-        tasks, positions = [], []
+        tasks = []
         for scenario, entry in section.items():
-            where = f"stream.{clip(scenario)}"
+            where = f"stream.{key_part(scenario)}"
             if not isinstance(scenario, str) or not scenario.replace("_", "").isalnum():
                 raise ParamsError(f"{source}: {where}: expected a scenario name (letters, digits and _), the stem of its "
                                   "map <data.maps_dir>/<scenario>.osm")
-            check_keys(entry, ("task", "short", "kind"), where, source)
-            position = get(params, f"stream.{scenario}.task", source)
-            short, kind = get(params, f"stream.{scenario}.short", source), get(params, f"stream.{scenario}.kind", source)
-            if not isinstance(position, int) or isinstance(position, bool) or not 1 <= position <= len(section):
-                raise ParamsError(f"{source}: {where}.task is {clip(position)}; expected the scenario's position in the "
+            checked = parse_value(StreamEntry, entry, where, source)
+            if checked.task > len(section):
+                raise ParamsError(f"{source}: {where}.task is {checked.task}; expected the scenario's position in the "
                                   f"stream, 1..{len(section)}")
-            if not isinstance(short, str) or not short.isalnum():
-                raise ParamsError(f"{source}: {where}.short is {clip(short)}; expected a short name (letters and digits)")
-            if kind not in KINDS:
-                raise ParamsError(f"{source}: {where}.kind is {clip(kind)}; expected one of {', '.join(KINDS)}")
-            tasks.append((position, short, scenario, kind))
-            positions.append(position)
+            tasks.append((checked.task, checked.short, scenario, checked.kind))
+        positions = [t[0] for t in tasks]
         twice = sorted({p for p in positions if positions.count(p) > 1})
         if twice:
             raise ParamsError(f"{source}: stream: two scenarios are task {twice[0]}; expected positions 1..{len(section)}, "
                               "each once")
-        tasks = [Task(p - 1, short, scenario, kind) for p, short, scenario, kind in sorted(tasks)]
-        shorts = [t.short for t in tasks]
+        ordered = tuple(Task(p - 1, short, scenario, kind) for p, short, scenario, kind in sorted(tasks))
+        shorts = [t.short for t in ordered]
         twice = sorted({s for s in shorts if shorts.count(s) > 1})
         if twice:
             raise ParamsError(f"{source}: stream: the short name {twice[0]} is given to two scenarios; each needs its own")
-        raw = get(params, "groups", source)
-        if not isinstance(raw, dict) or not raw:
-            raise ParamsError(f"{source}: groups is {clip(raw)}; expected a mapping of group name -> number of leading "
-                              "tasks (or their short names), e.g. {I: 5, II: 6}")
-        groups: dict[str, int] = {}
-        for name, value in raw.items():
-            where = f"groups.{clip(name)}"
-            if isinstance(value, list):
-                if value != shorts[: len(value)] or not value:
-                    raise ParamsError(f"{source}: {where} is {clip(value)}; a group is a prefix of the stream (one run "
-                                      f"yields every group), e.g. {shorts[: min(len(shorts), 3)]}")
-                size = len(value)
-            elif isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= len(tasks):
-                size = value
-            else:
-                raise ParamsError(f"{source}: {where} is {clip(value)}; expected a number of leading tasks in "
-                                  f"1..{len(tasks)} or their short names")
-            groups[str(name)] = size
-        sizes = list(groups.values())
-        if len(set(sizes)) != len(sizes):
-            raise ParamsError(f"{source}: groups: two groups span the same tasks ({sizes}); expected distinct prefixes")
-        return cls(tuple(tasks), dict(sorted(groups.items(), key=lambda kv: kv[1])))
+        return cls(ordered, _groups(get(params, "groups", source), shorts, source) if groups else {})
+
+
+def _groups(raw: Any, shorts: list[str], source: str) -> dict[str, int]:
+    """params ``groups``: name -> number of leading tasks (a length, or the short names of a prefix)."""
+    from pipeline.params import ParamsError
+
+    if not isinstance(raw, dict) or not raw:
+        raise ParamsError(f"{source}: groups is {clip(raw)}; expected a mapping of group name -> number of leading "
+                          "tasks (or their short names), e.g. {I: 5, II: 6}")
+    groups: dict[str, int] = {}
+    for name, value in raw.items():
+        where = f"groups.{clip(name)}"
+        if isinstance(value, list):
+            if value != shorts[: len(value)] or not value:
+                raise ParamsError(f"{source}: {where} is {clip(value)}; a group is a prefix of the stream (one run "
+                                  f"yields every group), e.g. {shorts[: min(len(shorts), 3)]}")
+            size = len(value)
+        elif isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= len(shorts):
+            size = value
+        else:
+            raise ParamsError(f"{source}: {where} is {clip(value)}; expected a number of leading tasks in "
+                              f"1..{len(shorts)} or their short names")
+        groups[str(name)] = size
+    sizes = list(groups.values())
+    if len(set(sizes)) != len(sizes):
+        raise ParamsError(f"{source}: groups: two groups span the same tasks ({sizes}); expected distinct prefixes")
+    return dict(sorted(groups.items(), key=lambda kv: kv[1]))
 
 
 def stream_short(params: dict[str, Any], scenario: str, source: str = "params.yaml") -> str:

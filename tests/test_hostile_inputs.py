@@ -29,7 +29,7 @@ from pipeline.data.maps import MapError, load_map
 from pipeline.data.samples import PreprocessConfig, write_samples
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import atomic_path, write_json
-from pipeline.params import ParamsError, check_keys, load_params
+from pipeline.params import DataParams, ParamsError, load_params, parse_value
 from pipeline.sim.output import MARKER, claim_out_dir
 from pipeline.sim.config import SimConfig
 from pipeline.stages import preprocess as preprocess_stage
@@ -498,9 +498,10 @@ def test_cuda_device_on_a_cpu_only_torch() -> None:
 
 
 @pytest.mark.parametrize(("value", "expected"), [
-    (1000, r"'preprocess.raster_resolution' is 1000; expected a number >= 0.1 and <= 23"),
-    (0.3, r"'preprocess.raster_resolution' is 0.3; expected a resolution that divides the lateral raster extent \(46 m"),
-    (0, r"'preprocess.raster_resolution' is 0; expected a number >= 0.1"),
+    (1000, r"params.yaml: preprocess.raster_resolution is 1000; expected a number >= 0.1 and <= 23"),
+    (0.3, r"params.yaml: preprocess.raster_resolution is 0.3; expected a resolution that divides the lateral raster "
+          r"extent \(46 m"),
+    (0, r"params.yaml: preprocess.raster_resolution is 0; expected a number >= 0.1"),
 ])
 def test_raster_resolution_values(value: float, expected: str) -> None:
     with pytest.raises(ParamsError, match=expected):
@@ -576,8 +577,8 @@ def test_duplicate_params_key_is_refused(tmp_path: Path) -> None:
     path.write_text("preprocess:\n  seed: 0\n  seed: 1\n")
     with pytest.raises(ParamsError, match=r"line 3, column 3: duplicate key 'seed' \(first given on line 2\)"):
         load_params(path)
-    with pytest.raises(ParamsError, match=r"'x' is 3; expected a mapping"):
-        check_keys(3, ["a"], "x")
+    with pytest.raises(ParamsError, match=r"p.yaml: x is 3; expected a mapping of the keys raw_root, maps_dir, samples_dir"):
+        parse_value(DataParams, 3, "x", "p.yaml")
 
 
 def test_timestamp_checked_against_frame_id(tmp_path: Path) -> None:

@@ -214,7 +214,7 @@ def test_a_method_listed_twice_is_refused(tmp_path: Path) -> None:
 
     params = {"sweep": {"seeds": [0], "main_buffer": 10, "methods": ["der", "der"], "buffer_sizes": [10],
                         "extra_methods": [], "memory_free": ["vanilla", "joint"]}, "train": {"runs_dir": "runs"}}
-    with pytest.raises(ParamsError, match=r"sweep.methods lists der twice"):
+    with pytest.raises(ParamsError, match=r"sweep.methods is \['der', 'der'\]; expected each value once \(der is listed twice\)"):
         Sweep.from_params(params)
 
 
@@ -334,7 +334,7 @@ def _params_with(tmp_path: Path, key: str, value, base: Path | None = None) -> P
     ("train.runs_dir", "../runs", "train.runs_dir '../runs' leads out of the project"),
     ("train.threads", 4096, "train.threads is 4096; expected an integer >= 1 and <= "),
     ("train.lr", 0, "train.lr is 0; expected a number > 0 and <= 1"),
-    ("model.channels", 100_000, "model.channels must be an integer in 1..256, got 100000"),
+    ("model.channels", 100_000, "model.channels is 100000; expected an integer >= 1 and <= 256"),
 ])
 def test_wrong_train_params_are_one_line_naming_the_file_and_key(tmp_path: Path, key: str, value, expected: str) -> None:
     from test_hostile_inputs import train_stage
@@ -369,10 +369,10 @@ def test_a_model_deeper_than_the_raster_and_a_negative_buffer_are_named(tmp_path
     ({"DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "intersection"},
       "DR_USA_Roundabout_FT": {"task": 2, "short": "MA", "kind": "roundabout"}},
      "stream: the short name MA is given to two scenarios"),
-    ({"DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "crossing"}}, "stream.'DR_USA_Intersection_MA'.kind is "
-     "'crossing'; expected one of intersection, roundabout, merging"),
+    ({"DR_USA_Intersection_MA": {"task": 1, "short": "MA", "kind": "crossing"}}, "stream.DR_USA_Intersection_MA.kind is "
+     "'crossing'; expected 'intersection', 'roundabout' or 'merging'"),
     ({"DR_USA_Intersection_MA": {"task": 2, "short": "MA", "kind": "intersection"}},
-     "stream.'DR_USA_Intersection_MA'.task is 2; expected the scenario's position in the stream, 1..1"),
+     "stream.DR_USA_Intersection_MA.task is 2; expected the scenario's position in the stream, 1..1"),
 ])
 def test_a_stream_entry_as_a_path_a_short_name_twice_or_an_unknown_kind_is_refused(tmp_path: Path, value,
                                                                                   expected: str) -> None:

@@ -89,9 +89,12 @@ def test_zero_buffer_is_fine_for_memory_free_methods(method: str) -> None:
 
 def test_settings_other_than_the_declared_ones_are_errors() -> None:
     args = {"lr": 0.1, "generator": torch.Generator(), "buffer_size": 4}
-    with pytest.raises(ValueError, match=r"method 'der' takes the settings alpha, replay_batch, got alpha"):
+    with pytest.raises(ValueError, match=r"method 'der': missing key 'methods.der.replay_batch'"):
         make_learner("der", TinyModel(), tiny_loss, settings={"alpha": 1.0}, **args)
-    with pytest.raises(ValueError, match=r"method 'ewc' needs gamma a number >= 0 and <= 1, got 1.5"):
+    with pytest.raises(ValueError, match=r"method 'der': unknown key methods.der.replay \(did you mean "
+                                         r"methods.der.replay_batch\?\); methods.der takes: alpha, replay_batch"):
+        make_learner("der", TinyModel(), tiny_loss, settings={"alpha": 1.0, "replay_batch": 8, "replay": 8}, **args)
+    with pytest.raises(ValueError, match=r"method 'ewc': methods.ewc.gamma is 1.5; expected a number >= 0 and <= 1"):
         make_learner("ewc", TinyModel(), tiny_loss, settings={"penalty": 1.0, "gamma": 1.5}, **args)
 
 

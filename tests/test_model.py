@@ -128,7 +128,9 @@ def test_config_from_params_and_device() -> None:
     assert cfg == ModelConfig()
     with pytest.raises(ParamsError, match="model.chanels"):
         ModelConfig.from_params({"model": {"chanels": 8}})
-    with pytest.raises(ParamsError, match="groups"):
+    with pytest.raises(ParamsError, match=r"p.yaml: model: groups \(4\) must divide channels \(6\)"):
+        ModelConfig.from_params({"model": {"channels": 6, "groups": 4}}, "p.yaml")
+    with pytest.raises(ValueError, match="groups"):  # built in code: pydantic's ValidationError
         ModelConfig(channels=6, groups=4)
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")

@@ -307,7 +307,7 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypa
         write_parquet(samples / "val" / f"{PAPER_STREAM.tasks[i].scenario}.parquet", fake_split(3, 9 + i), PAPER_STREAM.tasks[i].scenario, "val")
     params = {
         "data": {"samples_dir": str(samples)},
-        "model": dataclasses.asdict(MODEL),
+        "model": MODEL.model_dump(),
         "train": {"runs_dir": str(tmp_path / "runs"), **dataclasses.asdict(CFG)},
         "methods": {"der": tiny_settings("der")},
         **PAPER_STREAM.to_json(),
@@ -330,7 +330,7 @@ def test_stage_runs_end_to_end_from_parquet_and_resumes(tmp_path: Path, monkeypa
 
 
 def test_train_params_errors_name_the_key(tmp_path: Path) -> None:
-    protocol = {k: v for k, v in dataclasses.asdict(CFG).items() if k != "settings"}
+    protocol = {"runs_dir": "runs", **{k: v for k, v in dataclasses.asdict(CFG).items() if k != "settings"}}
     params = {"train": dict(protocol), "methods": {"h2c": tiny_settings("h2c"), "der": {"alpha": 0.5, "replay_batch": 2}}}
     assert TrainConfig.from_params(params, "h2c") == dataclasses.replace(CFG, settings=tiny_settings("h2c"))
     # a method holds only its own settings: editing h2c's entry cannot change der's configuration

@@ -49,7 +49,6 @@ def test_overlap_share_counts_frames() -> None:
 
 def test_yaw_rate_stats_detect_vertex_spikes() -> None:
     def track(psi: np.ndarray) -> pl.DataFrame:
-        n = len(psi)
         return _frame([(1.0, 1, f + 1, 0.0, 0.0, 5 * np.cos(p), 5 * np.sin(p), float(p), 4.5, 1.8) for f, p in enumerate(psi)])
 
     smooth = yaw_rate_stats(track(np.linspace(0.0, np.pi / 2, 100)))

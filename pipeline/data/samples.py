@@ -56,18 +56,19 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
+from pydantic import AfterValidator
 
 from pipeline.data.frames import heading_to_local, vector_to_local, world_to_local
 from pipeline.data.interaction import CAR, N_FRAMES
-from pipeline.errors import InputError, clip
+from pipeline.errors import InputError
 from pipeline.io import atomic_path
-from pipeline.params import ParamsError, check_keys, number, params_hash
+from pipeline.params import Number, Section, Seed, params_hash, parse_value, problem
 
 SCHEMA_VERSION = "1"
 META_SCHEMA_VERSION = b"h2c.schema_version"
@@ -91,8 +92,6 @@ PatchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 DEFAULT_CHUNK_CASES = 256
 
-#: Keys of params.yaml's ``preprocess:`` section (the first four are required).
-PREPROCESS_KEYS: tuple[str, ...] = ("raster_resolution", "max_agents", "max_targets_per_case", "seed", "max_off_map_share")
 #: Keys that only set a check (they do not change the samples), left out of the params hash.
 CHECK_ONLY_KEYS: tuple[str, ...] = ("max_off_map_share",)
 #: Default largest share of a split's targets allowed off the map's drivable area.
@@ -122,42 +121,27 @@ class Shapes:
         return cls(**json.loads(text))
 
 
-@dataclass(frozen=True)
-class PreprocessConfig:
+def _whole_pixels(res: float) -> float:
+    lateral = LATERAL_EXTENT[1] - LATERAL_EXTENT[0]
+    if abs(lateral / res - round(lateral / res)) > 1e-6:
+        raise problem(f"expected a resolution that divides the lateral raster extent ({lateral:g} m, centred on the "
+                      "target) into whole pixels: 2.0, 1.0, 0.5, 0.25, ... (46 m / k)")
+    return res
+
+
+class PreprocessConfig(Section):
     """The ``preprocess:`` section of params.yaml, checked."""
 
-    raster_resolution: float  # m per raster pixel
-    max_agents: int  # agent slots per sample, target included
-    max_targets_per_case: int  # train split cap
-    seed: int  # train target choice
-    max_off_map_share: float = DEFAULT_MAX_OFF_MAP_SHARE  # a check, not a sample setting (not hashed)
+    raster_resolution: Annotated[Number(low=MIN_RESOLUTION, high=MAX_RESOLUTION), AfterValidator(_whole_pixels)]  # m/pixel
+    max_agents: Number(integer=True, low=1, high=MAX_AGENTS)  # agent slots per sample, target included
+    max_targets_per_case: Number(integer=True, low=1, high=MAX_AGENTS)  # train split cap
+    seed: Seed  # train target choice
+    max_off_map_share: Number(low=0.0, high=1.0) = DEFAULT_MAX_OFF_MAP_SHARE  # a check, not a sample setting (not hashed)
 
     @classmethod
     def from_params(cls, section: dict[str, Any], source: str = "params.yaml") -> PreprocessConfig:
         """Build from the ``preprocess`` mapping; :class:`ParamsError` names a missing/bad/unknown key."""
-        check_keys(section, PREPROCESS_KEYS, "preprocess", source)
-        for key in PREPROCESS_KEYS[:4]:
-            if key not in section:
-                raise ParamsError(f"{source}: missing key 'preprocess.{key}'")
-        res = number(section["raster_resolution"], "'preprocess.raster_resolution'", low=MIN_RESOLUTION,
-                     high=MAX_RESOLUTION, source=source)
-        lateral = LATERAL_EXTENT[1] - LATERAL_EXTENT[0]
-        if abs(lateral / res - round(lateral / res)) > 1e-6:
-            raise ParamsError(
-                f"{source}: 'preprocess.raster_resolution' is {clip(section['raster_resolution'])}; expected a "
-                f"resolution that divides the lateral raster extent ({lateral:g} m, centred on the target) into whole "
-                "pixels: 2.0, 1.0, 0.5, 0.25, ... (46 m / k)"
-            )
-        return cls(
-            raster_resolution=res,
-            max_agents=number(section["max_agents"], "'preprocess.max_agents'", integer=True, low=1,
-                              high=MAX_AGENTS, source=source),
-            max_targets_per_case=number(section["max_targets_per_case"], "'preprocess.max_targets_per_case'",
-                                        integer=True, low=1, high=MAX_AGENTS, source=source),
-            seed=number(section["seed"], "'preprocess.seed'", integer=True, low=0, high=2**63 - 1, source=source),
-            max_off_map_share=number(section.get("max_off_map_share", DEFAULT_MAX_OFF_MAP_SHARE),
-                                     "'preprocess.max_off_map_share'", low=0.0, high=1.0, source=source),
-        )
+        return parse_value(cls, section, "preprocess", source)
 
     def raster_hw(self) -> tuple[int, int]:
         """Raster rows (longitudinal) and columns (lateral) at this resolution."""

@@ -14,19 +14,19 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import polars as pl
 import torch
+from pydantic import AfterValidator
 
 from pipeline.data.frames import world_to_local
 from pipeline.data.loader import load_samples
 from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path, write_json
-from pipeline.params import ParamsError, check_keys, get
+from pipeline.params import Name, Number, ParamsError, Section, distinct, get, non_empty, parse, problem
 from pipeline.report import figures
 from pipeline.report.results import BOUNDS, MEMORY_FILE, Results, RunKey, Sweep, make_command
 from pipeline.report.claims import claims
@@ -35,7 +35,7 @@ from pipeline.report.tracks import figure_title as tracks_title
 from pipeline.tasks import Stream, Task
 from pipeline.train.metrics import fde
 from pipeline.train.model import HeatmapPredictor, ModelConfig, decode_endpoints
-from pipeline.train.run import SNAPSHOT_DIR
+from pipeline.train.run import SNAPSHOT_DIR, TrainParams
 
 REPORTS = Path("reports")
 
@@ -129,32 +129,49 @@ def _lanes_local(maps_dir: Path, task: Task, origin_xy: np.ndarray, origin_psi: 
     return lines
 
 
+def _below_one(value: float) -> float:
+    if value >= 1.0:
+        raise problem("expected a number > 0 and < 1")
+    return value
+
+
+class CaseStudyParams(Section):
+    """``report.case_study`` (Fig. 7): one test case of each task, after each of ``after`` tasks, per method."""
+
+    tasks: Annotated[list[Name], AfterValidator(non_empty), AfterValidator(distinct)]  # short names, e.g. [MA, FT]
+    after: Annotated[list[Number(integer=True, low=1)], AfterValidator(non_empty)]  # each one of train.snapshots
+    min_travel: Number(low=0.0)  # m the case's target travels in 3 s at least
+    methods: Annotated[list[Name], AfterValidator(non_empty), AfterValidator(distinct)]  # run at the main buffer
+
+
+class ReportParams(Section):
+    """params.yaml ``report:``."""
+
+    confidence: Annotated[Number(low=0.0, low_open=True), AfterValidator(_below_one)]  # paired t interval, in (0, 1)
+    case_study: CaseStudyParams
+
+
 def _case_study_params(params: dict[str, Any], sweep: Sweep, source: str) -> tuple[list[Task], list[int], float, list[str]]:
     """``report.case_study``: its tasks, the snapshots to show (each in ``train.snapshots``), min travel, methods."""
-    cs = get(params, "report.case_study")
-    check_keys(cs, ("tasks", "after", "min_travel", "methods"), "report.case_study")
+    cs = parse(ReportParams, params, "report", source).case_study
     tasks = []
-    for short in get(params, "report.case_study.tasks") or ():
+    for short in cs.tasks:
         if short not in sweep.stream.shorts:
             raise ParamsError(f"{source}: report.case_study.tasks: {short!r} is not one of "
                               f"{', '.join(sweep.stream.shorts)} (params.yaml stream)")
         tasks.append(sweep.stream.by_short(short))
-    if not tasks:
-        raise ParamsError(f"{source}: report.case_study.tasks is empty; name at least one task (e.g. [MA, FT])")
-    after = list(get(params, "report.case_study.after") or ())
-    kept = set(get(params, "train.snapshots") or ())
-    bad = [k for k in after if k not in kept]
-    if not after or bad:
+    kept = set(parse(TrainParams, params, "train", source).snapshots)
+    bad = [k for k in cs.after if k not in kept]
+    if bad:
         raise ParamsError(
-            f"{source}: report.case_study.after {after!r}: each must be one of train.snapshots "
+            f"{source}: report.case_study.after {cs.after!r}: each must be one of train.snapshots "
             f"{sorted(kept)!r} (the runs keep the weights after those tasks only)"
         )
-    methods = get(params, "report.case_study.methods")
     runs = [*sweep.table_methods, *sweep.extra_rows]
-    if not methods or any(m not in runs for m in methods):
-        raise ParamsError(f"{source}: report.case_study.methods {methods!r}: expected methods that the sweep runs "
+    if any(m not in runs for m in cs.methods):
+        raise ParamsError(f"{source}: report.case_study.methods {cs.methods!r}: expected methods that the sweep runs "
                           f"at its main buffer size ({', '.join(runs)})")
-    return tasks, after, float(get(params, "report.case_study.min_travel")), list(methods)
+    return tasks, cs.after, cs.min_travel, cs.methods
 
 
 def _case(samples_dir: Path, task: Task, travel: float, source: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -174,12 +191,12 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path, sourc
     (the runs' snapshots; seed ``sweep.seeds[0]``, buffer ``sweep.main_buffer``)."""
     sweep = results.sweep
     tasks, after, travel, methods = _case_study_params(params, sweep, source)
-    model_cfg = ModelConfig.from_params(params)
+    model_cfg = ModelConfig.from_params(params, source)
     seed = sweep.seeds[0]
     models: dict[tuple[str, int], HeatmapPredictor] = {}
     cases = []
     for task in tasks:
-        case, meta = _case(Path(get(params, "data.samples_dir")), task, travel, source)
+        case, meta = _case(Path(get(params, "data.samples_dir", source)), task, travel, source)
         panels = []
         for method in methods:
             key = RunKey(method, sweep.buffer_of(method), seed)
@@ -295,9 +312,7 @@ def readme(results: Results, params: dict[str, Any], train_samples: int, confide
 def aggregate(params: dict[str, Any], results: Results, train_samples: int, out: Path = REPORTS,
               paper: dict[str, Any] | None = None, source: str = "params.yaml") -> None:
     """Write every file of ``reports/`` (see the module docstring); ``paper``: data/paper_results.json."""
-    confidence = float(get(params, "report.confidence"))
-    if not 0.0 < confidence < 1.0 or math.isnan(confidence):
-        raise ParamsError(f"{source}: report.confidence must be in (0, 1), got {confidence!r}")
+    confidence = parse(ReportParams, params, "report", source).confidence
     write_json(out / "metrics.json", metrics_json(results))
     write_json(out / "sweep.json", {**results.sweep.to_json(), "train_samples": train_samples, "confidence": confidence,
                                     "data": data_counts(results)})

@@ -19,14 +19,15 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import polars as pl
+from pydantic import AfterValidator, BeforeValidator, model_validator
 
 from pipeline.errors import InputError, clip
 from pipeline.metric import Metric, summary_names
-from pipeline.params import ParamsError, check_keys, get, run_dir
+from pipeline.params import Name, Number, ParamsError, Section, distinct, non_empty, parse, run_dir
 from pipeline.tasks import PAPER_STREAM, Stream
 
 #: The memory-free methods that frame Tables II-III (the lower and the upper bound), always run.
@@ -73,7 +74,25 @@ class RunKey:
         return f"method {self.method}, seed {self.seed}, buffer {self.buffer}"
 
 
-SWEEP_KEYS: tuple[str, ...] = ("seeds", "main_buffer", "methods", "buffer_sizes", "extra_methods", "memory_free")
+_Sizes = Annotated[list[Number(integer=True, low=0)], AfterValidator(non_empty), AfterValidator(distinct)]
+_Methods = Annotated[list[Name], BeforeValidator(lambda v: [] if v is None else v), AfterValidator(distinct)]
+
+
+class SweepParams(Section):
+    """params.yaml ``sweep:`` (the registry checks of the method lists are :meth:`Sweep.from_params`'s)."""
+
+    seeds: _Sizes
+    main_buffer: Number(integer=True, low=0)  # one of buffer_sizes
+    methods: _Methods  # with memory, at every buffer size
+    buffer_sizes: _Sizes
+    extra_methods: _Methods = []  # with memory, at main_buffer
+    memory_free: _Methods  # once per seed (bs0); must hold BOUNDS
+
+    @model_validator(mode="after")
+    def _main_in_sizes(self) -> SweepParams:
+        if self.main_buffer not in self.buffer_sizes:
+            raise ValueError(f"main_buffer ({self.main_buffer}) must be one of buffer_sizes {self.buffer_sizes}")
+        return self
 
 
 @dataclass(frozen=True)
@@ -98,26 +117,14 @@ class Sweep:
 
     @classmethod
     def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> Sweep:
-        check_keys(get(params, "sweep", source), SWEEP_KEYS, "sweep", source)
-        seeds = tuple(get(params, "sweep.seeds", source))
-        sizes = tuple(get(params, "sweep.buffer_sizes", source))
-        main = get(params, "sweep.main_buffer", source)
-        for name, values in (("seeds", seeds), ("buffer_sizes", sizes)):
-            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-                raise ParamsError(f"{source}: sweep.{name} must be a non-empty list of non-negative integers, got {list(values)!r}")
-            if len(set(values)) != len(values):
-                raise ParamsError(f"{source}: sweep.{name} lists a value twice: {list(values)!r}")
-        if main not in sizes:
-            raise ParamsError(f"{source}: sweep.main_buffer ({main!r}) must be one of sweep.buffer_sizes {list(sizes)}")
+        sweep = parse(SweepParams, params, "sweep", source)
+        seeds, sizes, main = tuple(sweep.seeds), tuple(sweep.buffer_sizes), sweep.main_buffer
         from pipeline.metric import declared
         from pipeline.train.learners import methods as registered  # torch: imported only when params are checked
 
         known = registered()
-        lists = {name: tuple(get(params, f"sweep.{name}", source) or ()) for name in ("methods", "extra_methods", "memory_free")}
+        lists = {name: tuple(getattr(sweep, name)) for name in ("methods", "extra_methods", "memory_free")}
         for name, values in lists.items():
-            twice = sorted({str(m) for m in values if values.count(m) > 1})
-            if twice:
-                raise ParamsError(f"{source}: sweep.{name} lists {', '.join(twice)} twice: {list(values)!r}")
             want_memory = name != "memory_free"
             for m in values:
                 if m not in known:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator, BeforeValidator, create_model, model_validator
 
 from pipeline.errors import clip
-from pipeline.params import ParamsError, number
+from pipeline.params import Name, Number, ParamsError, PathStr, Section, Seed, parse_value, problem
 
 
 DT = 0.1  #: simulation step (s), the INTERACTION frame interval
@@ -56,32 +57,21 @@ class SimConfig:
 
     @classmethod
     def from_params(cls, section: dict[str, Any], source: str = "params.yaml", task: str | None = None) -> SimConfig:
-        """Config from the ``simulate`` params section (keys named like the fields; the stage's own keys
-        are not read here). Each value is checked against :data:`_RANGES`; :class:`ParamsError` names it.
+        """Config from the ``simulate`` params section (keys named like the fields, checked by :class:`SimKnobs`;
+        the stage's own keys, :data:`STAGE_KEYS`, are not read here); omitted knobs keep their defaults.
 
         ``arrival_rate`` may be one number or a mapping from task short name (``MA``, ``FT``, ...) to a
         number (per-scenario demand); a mapping needs ``task``, the short name of the scenario simulated."""
-        kw: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name not in section:
-                continue
-            value, key = section[f.name], f"simulate.{f.name}"
-            if f.name == "arrival_rate" and isinstance(value, dict):
-                if task is None or task not in value:
-                    raise ParamsError(f"{source}: {key} has no entry for task {task}; expected a number per task of "
-                                      f"the stream (it has: {', '.join(map(str, value))})")
-                value, key = value[task], f"{key}.{task}"
-            low, high, low_open = _RANGES[f.name]
-            if isinstance(f.default, tuple):
-                if not isinstance(value, (list, tuple)) or len(value) != 2:
-                    raise ParamsError(f"{source}: {key} is {clip(value)}; expected a pair [low, high]")
-                pair = tuple(number(v, key, low=low, high=high, low_open=low_open, source=source) for v in value)
-                if f.name != "desired_speed_factor" and pair[0] > pair[1]:
-                    raise ParamsError(f"{source}: {key} is {clip(value)}; expected [low, high] with low <= high")
-                kw[f.name] = pair
-            else:
-                integer = isinstance(f.default, int)
-                kw[f.name] = number(value, key, integer=integer, low=low, high=high, low_open=low_open, source=source)
+        if not isinstance(section, dict):
+            raise ParamsError(f"{source}: simulate is {clip(section)}; expected a mapping")
+        knobs = parse_value(SimKnobs, {k: v for k, v in section.items() if k not in STAGE_KEYS}, "simulate", source)
+        kw = {name: value for name, value in knobs if value is not None}
+        if isinstance(kw.get("arrival_rate"), dict):
+            rates = kw["arrival_rate"]
+            if task is None or task not in rates:
+                raise ParamsError(f"{source}: simulate.arrival_rate has no entry for task {task}; expected a number per "
+                                  f"task of the stream (it has: {', '.join(map(str, rates))})")
+            kw["arrival_rate"] = rates[task]
         return cls(**kw)
 
 
@@ -108,6 +98,71 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
     "max_worlds": (1, 4096, False),
     "windows_per_world": (1, 100_000, False),
 }
+
+
+def _pair(value: Any) -> Any:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise problem("expected a pair [low, high]")
+    return tuple(value)
+
+
+def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
+    if pair[0] > pair[1]:
+        raise problem("expected [low, high] with low <= high")
+    return pair
+
+
+def _knob_type(f: Any) -> Any:
+    """A :class:`SimConfig` field's type in params: its range (:data:`_RANGES`); a pair for a tuple field
+    (ordered, but for the mean and std of ``desired_speed_factor``); ``arrival_rate`` also per task."""
+    low, high, low_open = _RANGES[f.name]
+    scalar = Number(integer=type(f.default) is int, low=low, high=high, low_open=low_open)
+    if isinstance(f.default, tuple):
+        pair = Annotated[tuple[scalar, scalar], BeforeValidator(_pair)]
+        return pair if f.name == "desired_speed_factor" else Annotated[pair, AfterValidator(_ordered)]
+    if f.name == "arrival_rate":
+        return scalar | dict[str, scalar]
+    return scalar
+
+
+#: The simulator knobs of params ``simulate`` (every :class:`SimConfig` field, each optional).
+SimKnobs = create_model("SimKnobs", __base__=Section, __doc__="The simulator knobs of params ``simulate``.",
+                        **{f.name: (_knob_type(f), None) for f in fields(SimConfig)})  # None: omitted
+
+#: The simulate stage's own keys of the section (the rest are :class:`SimConfig` knobs).
+STAGE_KEYS: tuple[str, ...] = ("out_dir", "seed", "profile", "profiles")
+#: Most training samples or validation cases of one scenario.
+MAX_COUNT = 10_000_000
+
+
+class ProfileCounts(Section):
+    """``simulate.profiles.<profile>``: training samples and validation cases per task short name."""
+
+    train_samples: dict[str, Number(integer=True, low=1, high=MAX_COUNT)]
+    val_cases: dict[str, Number(integer=True, low=1, high=MAX_COUNT)]
+
+
+class SimulateParams(SimKnobs):  # type: ignore[misc, valid-type]
+    """params.yaml ``simulate:``: where and how much to simulate, and the knobs (:class:`SimKnobs`)."""
+
+    out_dir: PathStr  # where the simulator writes; never the licensed data's root
+    seed: Seed
+    profile: Name  # one of profiles
+    profiles: dict[str, ProfileCounts]
+
+    @model_validator(mode="after")
+    def _known_profile(self) -> SimulateParams:
+        if self.profile not in self.profiles:
+            raise ValueError(f"profile {self.profile!r} is not one of simulate.profiles: {', '.join(self.profiles)}")
+        return self
+
+    def counts(self, short: str, source: str = "params.yaml") -> tuple[int, int]:
+        """(training samples, validation cases) of the task ``short`` in the chosen profile."""
+        counts = self.profiles[self.profile]
+        if short not in counts.train_samples or short not in counts.val_cases:
+            raise ParamsError(f"{source}: simulate.profiles.{self.profile} needs train_samples.{short} and "
+                              f"val_cases.{short}")
+        return counts.train_samples[short], counts.val_cases[short]
 
 
 def split_rng(seed: int, scenario: str, split: str) -> np.random.Generator:

@@ -1,7 +1,7 @@
 """Stage ``preprocess``: INTERACTION tracks + lanelet2 map -> Parquet samples of one scenario.
 
-Reads params ``data.raw_root``, ``data.maps_dir``, ``data.samples_dir`` and the ``preprocess``
-section. Input ``<raw_root>/<split>/<SCENARIO>_<split>.csv`` and ``<maps_dir>/<SCENARIO>.osm``;
+Reads params ``stream.<SCENARIO>.short`` and the ``data`` (all three paths, so a misspelt key of it is
+named here) and ``preprocess`` sections. Input ``<raw_root>/<split>/<SCENARIO>_<split>.csv`` and ``<maps_dir>/<SCENARIO>.osm``;
 output ``<samples_dir>/<split>/<SCENARIO>.parquet`` (see :mod:`pipeline.data.samples`), written
 atomically: both splits of a run are renamed into place only when both succeeded, so a failure
 never leaves a scenario's train and val files from different runs. The map is rasterised once for
@@ -28,12 +28,14 @@ from pipeline.errors import clean_errors
 from pipeline.data.interaction import check_no_shared_cases, read_tracks, track_signatures
 from pipeline.data.maps import load_scenario_map
 from pipeline.io import atomic_path
-from pipeline.params import check_data_section, get, load_params
+from pipeline.params import check_data_section, get, stage_params
 from pipeline.progress import progress_bar
 from pipeline.data.raster import N_CHANNELS, crop_patches, rasterise_map
 from pipeline.data.samples import SPLITS, PreprocessConfig, SampleSummary, write_samples
 from pipeline.tasks import stream_short
 
+#: The params this stage reads: exactly its ``params:`` in dvc.yaml (``{scenario}``: the stage's scenario).
+PARAMS: tuple[str, ...] = ("stream.{scenario}.short", "data", "preprocess")
 #: Track positions may lie this far (m) outside the map's lanelets (bounding box) before a file is refused.
 MAP_MARGIN_M = 200.0
 
@@ -83,14 +85,15 @@ def main(
     split: Optional[str] = typer.Option(None, "--split", help="train or val (default: both)."),
 ) -> None:
     """Turn one scenario's INTERACTION tracks and map into Parquet samples."""
-    p = load_params(params)
-    check_data_section(p, str(params))
-    PreprocessConfig.from_params(get(p, "preprocess", str(params)), str(params))
-    stream_short(p, scenario, str(params))
+    source = str(params)
+    p = stage_params(params, [key.format(scenario=scenario) for key in PARAMS], "preprocess")
+    data = check_data_section(p, source)
+    PreprocessConfig.from_params(get(p, "preprocess", source), source)
+    stream_short(p, scenario, source)
     if split is not None and split not in SPLITS:
         raise ValueError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
     preprocess_scenario(
-        Path(get(p, "data.raw_root")), Path(get(p, "data.maps_dir")), Path(get(p, "data.samples_dir")),
+        Path(data.raw_root), Path(data.maps_dir), Path(data.samples_dir),
         scenario, (split,) if split else SPLITS, get(p, "preprocess"),
     )
 

@@ -1,6 +1,6 @@
 """Stage ``reference``: the non-learning predictors of :mod:`pipeline.train.reference` on every task's test set.
 
-Reads params ``data.samples_dir``. Input ``<samples_dir>/val/<SCENARIO>.parquet`` of the eight
+Reads params ``stream`` and ``data.samples_dir`` (:data:`PARAMS`). Input ``<samples_dir>/val/<SCENARIO>.parquet`` of the eight
 tasks; output ``<out>`` (default ``runs/reference/metrics.json``, DVC metrics):
 ``{"tasks": [...], "train_samples": {task short: n}, "predictors": {name: {task short: {fde, mr,
 mr_2m, n}}}}`` (FDE in m, miss rates as fractions, like the runs' R matrices; the training-sample
@@ -23,11 +23,13 @@ from rich.table import Table
 from pipeline.data.loader import load_samples
 from pipeline.errors import InputError, clean_errors
 from pipeline.io import write_json
-from pipeline.params import get, load_params
+from pipeline.params import DataParams, field_value, stage_params
 from pipeline.tasks import Stream
 from pipeline.train.reference import REFERENCES, evaluate_reference
 
 DEFAULT_OUT = Path("runs/reference/metrics.json")
+#: The params this stage reads: exactly its ``params:`` in dvc.yaml.
+PARAMS: tuple[str, ...] = ("stream", "data.samples_dir")
 
 
 @clean_errors
@@ -36,8 +38,10 @@ def main(
     out: Path = typer.Option(DEFAULT_OUT, "--out", help="Output JSON file."),
 ) -> None:
     """Evaluate the constant-velocity and CTRA predictors on the test set (val split) of every task."""
-    p = load_params(params)
-    samples_dir, tasks = Path(get(p, "data.samples_dir", str(params))), Stream.from_params(p, str(params)).tasks
+    source = str(params)
+    p = stage_params(params, PARAMS, "reference")
+    samples_dir = Path(field_value(DataParams, p, "data.samples_dir", source))
+    tasks = Stream.from_params(p, source, groups=False).tasks
     results: dict[str, dict[str, dict[str, float]]] = {name: {} for name in REFERENCES}
     for task in tasks:
         test = load_samples(samples_dir / "val" / f"{task.scenario}.parquet").tensors

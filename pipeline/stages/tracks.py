@@ -1,6 +1,6 @@
 """Stage ``tracks``: one figure per scenario of the default data's training tracks over the map.
 
-Reads params ``data.raw_root``, ``data.maps_dir`` and ``scenarios``; writes
+Reads params ``stream``, ``data.raw_root`` and ``data.maps_dir`` (:data:`PARAMS`); writes
 ``reports/tracks/<SCENARIO>.png`` (:func:`pipeline.report.tracks.tracks_figure`) and prints each
 scenario's overlap share, yaw-rate-change p99 and lanelet coverage.
 """
@@ -19,12 +19,14 @@ from rich.console import Console
 from pipeline.data.interaction import read_tracks
 from pipeline.data.maps import load_scenario_map
 from pipeline.errors import clean_errors
-from pipeline.params import ParamsError, check_data_section, get, load_params
+from pipeline.params import DataParams, ParamsError, field_value, stage_params
 from pipeline.progress import progress_bar
 from pipeline.report.tracks import figure_title, tracks_figure
 from pipeline.tasks import Stream
 
 OUT_DIR = Path("reports/tracks")
+#: The params this stage reads: exactly its ``params:`` in dvc.yaml.
+PARAMS: tuple[str, ...] = ("stream", "data.raw_root", "data.maps_dir")
 
 
 @clean_errors
@@ -34,11 +36,11 @@ def main(
     out_dir: Path = typer.Option(OUT_DIR, "--out-dir", help="Folder of the PNGs."),
 ) -> None:
     """Draw the training tracks of ``scenario`` (or of every scenario in params) over its map."""
-    p = load_params(params)
     source = str(params)
-    check_data_section(p, source)
-    raw_root, maps_dir = Path(get(p, "data.raw_root", source)), Path(get(p, "data.maps_dir", source))
-    stream = Stream.from_params(p, source)
+    p = stage_params(params, PARAMS, "tracks")
+    raw_root = Path(field_value(DataParams, p, "data.raw_root", source))
+    maps_dir = Path(field_value(DataParams, p, "data.maps_dir", source))
+    stream = Stream.from_params(p, source, groups=False)
     scenarios = [scenario] if scenario else list(stream.scenarios)
     for sc in scenarios:
         try:

@@ -12,7 +12,7 @@ pin_stage(__name__)  # before numpy and torch: the pinned environment of pipelin
 
 import shutil
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -21,26 +21,29 @@ from rich.table import Table
 from pipeline.errors import clean_errors
 from pipeline.metric import declared
 from pipeline.train.model import HeatmapPredictor, ModelConfig, count_parameters
-from pipeline.params import check_data_section, check_runs_dir, ParamsError, get, load_params, run_dir
+from pipeline.params import DataParams, ParamsError, check_runs_dir, field_value, parse, run_dir, stage_params
 from pipeline.train.run import (
     CHECKPOINT,
     SNAPSHOT_DIR,
     Run,
     StaleCheckpointError,
     TrainConfig,
+    TrainParams,
     check_method,
     load_stream,
 )
 from pipeline.tasks import Stream
 
 
-def _snapshot_rows(params: dict[str, Any], source: str, n_tasks: int) -> tuple[int, ...]:
+#: The params this stage reads: exactly its ``params:`` in dvc.yaml (``{method}``: the run's method).
+PARAMS: tuple[str, ...] = ("stream", "groups", "data.samples_dir", "model", "train", "methods.{method}")
+
+
+def _snapshot_rows(snapshots: list[int], source: str, n_tasks: int) -> tuple[int, ...]:
     """``train.snapshots``: the rows (1-based task counts) after which the model's weights are kept."""
-    rows = params.get("train", {}).get("snapshots", [])
-    if not isinstance(rows, list) or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= n_tasks
-                                             for k in rows):
-        raise ParamsError(f"{source}: train.snapshots must be a list of task counts in 1..{n_tasks}, got {rows!r}")
-    return tuple(rows)
+    if any(k > n_tasks for k in snapshots):
+        raise ParamsError(f"{source}: train.snapshots must be a list of task counts in 1..{n_tasks}, got {snapshots!r}")
+    return tuple(snapshots)
 
 
 @clean_errors
@@ -62,22 +65,24 @@ def main(
     with ``--restart-stale`` (as ``dvc repro`` runs the stage after a params or code change), removed.
     """
     check_method(method, buffer_size)
-    p = load_params(params)
-    check_data_section(p, str(params))
-    cfg = TrainConfig.from_params(p, method, source=str(params))  # checks train.device too
-    model_cfg = ModelConfig.from_params(p, str(params))
-    task_stream = Stream.from_params(p, str(params))
-    stream = load_stream(Path(get(p, "data.samples_dir")), task_stream, tasks)
+    source = str(params)
+    p = stage_params(params, [key.format(method=method) for key in PARAMS], "train")
+    samples_dir = Path(field_value(DataParams, p, "data.samples_dir", source))
+    cfg = TrainConfig.from_params(p, method, source=source)  # checks train.device too
+    train = parse(TrainParams, p, "train", source)
+    model_cfg = ModelConfig.from_params(p, source)
+    task_stream = Stream.from_params(p, source)
+    stream = load_stream(samples_dir, task_stream, tasks)
     in_channels = stream[0].train["raster"].shape[1]
-    model_cfg.check_raster(*stream[0].train["raster"].shape[2:], source=str(params))
-    out_dir = out if out is not None else run_dir(check_runs_dir(p, str(params)), method, buffer_size, seed)
+    model_cfg.check_raster(*stream[0].train["raster"].shape[2:], source=source)
+    out_dir = out if out is not None else run_dir(check_runs_dir(p, source), method, buffer_size, seed)
     n_parameters = count_parameters(HeatmapPredictor(model_cfg, in_channels))
     Console().print(f"HeatmapPredictor: {n_parameters:,} parameters, {in_channels} raster channels", highlight=False)
     used = {
-        "data": {"samples_dir": str(get(p, "data.samples_dir"))},
+        "data": {"samples_dir": str(samples_dir)},
         "model": {**model_cfg.as_dict(), "parameters": n_parameters},
     }
-    snapshots = _snapshot_rows(p, str(params), len(task_stream))
+    snapshots = _snapshot_rows(train.snapshots, source, len(task_stream))
 
     def run() -> Run:
         return Run(

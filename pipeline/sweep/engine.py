@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.params import load_params, number
+from pipeline.params import Number, Section, load_params, parse_value
 from pipeline.runenv import stage_env
 from pipeline.sweep.stale import StageSpec, SweepError, dvc
 
@@ -255,12 +255,17 @@ class Outcome:
     device: str = ""
 
 
+class DaskParams(Section):
+    """params.yaml ``dask:`` (``h2c-stage sweep`` only; no stage reads it)."""
+
+    runs_per_gpu: Number(integer=True, low=1) = 1  # runs sharing one GPU at a time
+
+
 def read_gpu_settings(params: Path) -> tuple[int, bool]:
     """(params ``dask.runs_per_gpu``, default 1: runs sharing one GPU at a time; whether runs may use a
     GPU at all: ``train.device`` is not ``cpu``). A bad value is a ParamsError naming the file and key."""
     p = load_params(params)
-    dask_section = p.get("dask") if isinstance(p.get("dask"), dict) else {}
-    per_gpu = number(dask_section.get("runs_per_gpu", 1), "dask.runs_per_gpu", integer=True, low=1, source=str(params))
+    per_gpu = parse_value(DaskParams, p.get("dask", {}), "dask", str(params)).runs_per_gpu
     device = str((p.get("train") if isinstance(p.get("train"), dict) else {}).get("device", "auto"))
     return per_gpu, not device.startswith("cpu")
 

@@ -30,7 +30,6 @@ of one (``v.unsqueeze(0)`` per key).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
@@ -39,8 +38,9 @@ from torch import Tensor, nn
 
 from h2c.grads import conv2d_weight_grads
 from h2c.interface import Batch
-from pipeline.errors import clip
-from pipeline.params import ParamsError
+from pydantic import model_validator
+
+from pipeline.params import Number, ParamsError, Section, parse
 
 # -- heatmap grid (metres, target frame) ------------------------------------------------------------
 X_MIN, X_MAX = -23.0, 23.0  #: lateral extent (m)
@@ -76,8 +76,7 @@ def resolve_device(name: str) -> torch.device:
 MODEL_LIMITS: dict[str, int] = {"channels": 256, "depth": 6, "agent_hidden": 1024, "groups": 256}
 
 
-@dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Section):
     """Width/depth of the predictor (params.yaml ``model:``).
 
     channels: width of the conv encoder at the raster resolution, doubled at each coarser level.
@@ -87,20 +86,16 @@ class ModelConfig:
     The device is a run setting (``train.device``), not a model one.
     """
 
-    channels: int = 8
-    depth: int = 3
-    agent_hidden: int = 64
-    groups: int = 4
+    channels: Number(integer=True, low=1, high=MODEL_LIMITS["channels"]) = 8
+    depth: Number(integer=True, low=1, high=MODEL_LIMITS["depth"]) = 3
+    agent_hidden: Number(integer=True, low=1, high=MODEL_LIMITS["agent_hidden"]) = 64
+    groups: Number(integer=True, low=1, high=MODEL_LIMITS["groups"]) = 4
 
-    def __post_init__(self) -> None:
-        for name in ("channels", "depth", "agent_hidden", "groups"):
-            value, high = getattr(self, name), MODEL_LIMITS[name]
-            if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= high:
-                raise ParamsError(f"params.yaml: model.{name} must be an integer in 1..{high}, got {clip(value)}")
+    @model_validator(mode="after")
+    def _groups_divide_channels(self) -> ModelConfig:
         if self.channels % self.groups:
-            raise ParamsError(
-                f"params.yaml: model.groups ({self.groups}) must divide model.channels ({self.channels})"
-            )
+            raise ValueError(f"groups ({self.groups}) must divide channels ({self.channels})")
+        return self
 
     def check_raster(self, height: int, width: int, source: str = "params.yaml") -> None:
         """Each of the ``depth`` stride-2 levels needs at least one pixel of a ``height`` x ``width`` raster."""
@@ -112,21 +107,11 @@ class ModelConfig:
 
     @classmethod
     def from_params(cls, params: dict[str, Any], source: str = "params.yaml") -> ModelConfig:
-        """Config from the whole params dict (its ``model`` section); unknown keys are an error naming ``source``."""
-        section = params.get("model")
-        if not isinstance(section, dict):
-            raise ParamsError(f"{source}: missing section 'model'")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(section) - known)
-        if unknown:
-            raise ParamsError(f"{source}: unknown key(s) model.{', model.'.join(unknown)}; known: {sorted(known)}")
-        try:
-            return cls(**section)
-        except ParamsError as exc:
-            raise ParamsError(str(exc).replace("params.yaml:", f"{source}:", 1)) from None
+        """Config from the whole params dict (its ``model`` section); a bad key is an error naming ``source``."""
+        return parse(cls, params, "model", source)
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return self.model_dump()
 
 
 def count_parameters(model: nn.Module) -> int:

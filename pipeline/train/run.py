@@ -74,7 +74,7 @@ from pipeline.io import atomic_path, write_json
 from pipeline.train.learners import get_method, make_learner
 from pipeline.data.loader import SampleFileError, load_samples
 from pipeline.train.model import resolve_device, task_loss
-from pipeline.params import ParamsError, check_keys, get, number
+from pipeline.params import Name, Number, ParamsError, PathStr, Section, get, parse
 from pipeline.progress import progress_bar
 from pipeline.runenv import pinned_settings
 from pipeline.tasks import PAPER_STREAM, Stream, Task
@@ -98,10 +98,22 @@ class StaleCheckpointError(InputError):
 _MODEL, _LEARNER, _SHUFFLE, _JOINT = 0, 1, 2, 3
 
 
-#: Every key of params.yaml ``train:`` (the protocol, the run directory root, the snapshot rows).
-TRAIN_KEYS: tuple[str, ...] = (
-    "runs_dir", "lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads", "snapshots",
-)
+class TrainParams(Section):
+    """params.yaml ``train:``: the protocol, the run directory root, the snapshot rows."""
+
+    runs_dir: PathStr  # <runs_dir>/<method>/bs<buffer>/seed<seed>/ (inside the project: check_runs_dir)
+    lr: Number(low=0.0, low_open=True, high=1.0)  # Adam's learning rate
+    batch_size: Number(integer=True, low=1)  # samples per step
+    epochs_per_task: Number(integer=True, low=1)
+    device: Name  # auto | cpu | cuda[:i] (checked usable: check_device)
+    eval_batch_size: Number(integer=True, low=1)
+    snapshots: list[Number(integer=True, low=1)] = []  # task counts after which the weights are kept (<= the stream's; none when absent)
+    # more threads than CPUs: spin-waits, or a MemoryError for thousands
+    threads: Number(integer=True, low=1, high=os.cpu_count() or 1)
+
+
+#: Every key of params.yaml ``train:``.
+TRAIN_KEYS: tuple[str, ...] = tuple(TrainParams.model_fields)
 
 
 @dataclass(frozen=True)
@@ -124,38 +136,22 @@ class TrainConfig:
     def from_params(cls, params: dict[str, Any], method: str, source: str = "params.yaml") -> TrainConfig:
         """The protocol from ``train.*`` and ``method``'s settings from ``methods.<method>.*``.
 
-        A bad key is a :class:`ParamsError` naming ``source`` and the key: unknown keys first (with a
-        did-you-mean), then missing ones, then values (types and ranges; ``train.device`` must be a
-        device this torch can use).
+        A bad key is a :class:`ParamsError` naming ``source`` and the key (:class:`TrainParams`, the method's
+        :attr:`~pipeline.train.learners.registry.Method.settings_model`; ``train.device`` must be a device this
+        torch can use).
         """
         try:
             spec = get_method(method)
         except ValueError as exc:
             raise ParamsError(f"{source}: {exc}") from None
-        check_keys(get(params, "train", source), TRAIN_KEYS, "train", source)
-        # a method without settings (vanilla, joint) may omit its entry
-        entry = params.get("methods", {}).get(method) if isinstance(params.get("methods"), dict) else None
+        train = parse(TrainParams, params, "train", source)
+        check_device(train.device, source)
+        methods = params.get("methods")
+        entry = methods.get(method) if isinstance(methods, dict) else None
         if entry is None and spec.settings:
             get(params, f"methods.{method}", source)  # raises: missing key
-        check_keys(entry or {}, spec.setting_names, f"methods.{method}", source)
-        values: dict[str, Any] = {}
-        for name in ("lr", "batch_size", "epochs_per_task", "device", "eval_batch_size", "threads"):
-            value, key = get(params, f"train.{name}", source), f"train.{name}"
-            if name == "device":
-                check_device(value, source)
-                values[name] = value
-            elif name == "lr":
-                values[name] = number(value, key, low=0.0, low_open=True, high=1.0, source=source)
-            elif name == "threads":  # more threads than CPUs: spin-waits, or a MemoryError for thousands
-                values[name] = number(value, key, integer=True, low=1, high=os.cpu_count() or 1, source=source)
-            else:
-                values[name] = number(value, key, integer=True, low=1, source=source)
-        values["settings"] = {
-            s.name: number(get(params, f"methods.{method}.{s.name}", source), f"methods.{method}.{s.name}",
-                           integer=s.kind is int, low=s.low, low_open=s.low_open, high=s.high, source=source)
-            for s in spec.settings
-        }
-        return cls(**values)
+        return cls(train.lr, train.batch_size, train.epochs_per_task, train.device, train.eval_batch_size,
+                   train.threads, spec.parse_settings(entry, source))
 
 
 def check_device(name: Any, source: str = "params.yaml") -> torch.device:

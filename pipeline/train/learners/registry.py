@@ -16,6 +16,7 @@ Loading happens on the first call of :func:`methods`, never at import of this mo
 from __future__ import annotations
 
 import difflib
+import functools
 import importlib
 import importlib.metadata
 import pkgutil
@@ -25,7 +26,10 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import torch
+from pydantic import create_model
 from torch import nn
+
+from pipeline.params import Number, Section, parse_value
 
 from h2c.interface import Learner, LossFn
 
@@ -47,6 +51,11 @@ class Setting:
     def describe(self) -> str:
         bound = f"{'>' if self.low_open else '>='} {self.low:g}" + (f" and <= {self.high:g}" if self.high is not None else "")
         return f"{'an integer' if self.kind is int else 'a number'} {bound}"
+
+    @property
+    def annotation(self) -> Any:
+        """The setting's type for its method's params model (:class:`pipeline.params.Section`)."""
+        return Number(integer=self.kind is int, low=self.low, low_open=self.low_open, high=self.high)
 
 
 # Settings several methods share (each method lists those it reads).
@@ -72,22 +81,28 @@ class Method:
     def setting_names(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.settings)
 
+    @functools.cached_property
+    def settings_model(self) -> type[Section]:
+        """The typed model of params ``methods.<name>``: exactly the declared settings, each required."""
+        fields: dict[str, Any] = {s.name: (s.annotation, ...) for s in self.settings}
+        return create_model(f"methods.{self.name}", __base__=Section, **fields)
+
+    def parse_settings(self, entry: Any, source: str = "params.yaml") -> dict[str, float | int]:
+        """params ``methods.<name>`` checked (:attr:`settings_model`); a method without settings may omit it."""
+        if entry is None and not self.settings:
+            entry = {}
+        return parse_value(self.settings_model, entry, f"methods.{self.name}", source).model_dump()
+
     @property
     def task_based(self) -> bool:
         return bool(getattr(self.factory, "task_based", False))
 
     def build(self, model: nn.Module, loss_fn: LossFn, *, lr: float, generator: torch.Generator, buffer_size: int,
               settings: dict[str, Any]) -> Learner:
-        """The learner around ``model``; ``settings`` must hold exactly :attr:`setting_names`, each in range."""
-        if sorted(settings) != sorted(self.setting_names):
-            raise ValueError(f"method {self.name!r} takes the settings {', '.join(self.setting_names) or '(none)'}, "
-                             f"got {', '.join(sorted(settings)) or '(none)'}")
-        for s in self.settings:
-            value = settings[s.name]
-            ok = value > s.low if s.low_open else value >= s.low
-            if not ok or (s.high is not None and value > s.high):
-                raise ValueError(f"method {self.name!r} needs {s.name} {s.describe()}, got {value}")
-        kwargs: dict[str, Any] = {"lr": lr, "generator": generator, **settings}
+        """The learner around ``model``; ``settings`` must hold exactly :attr:`setting_names`, each in range
+        (:meth:`parse_settings`)."""
+        kwargs: dict[str, Any] = {"lr": lr, "generator": generator,
+                                  **self.parse_settings(settings, source=f"method {self.name!r}")}
         if self.memory:
             if buffer_size <= 0:
                 raise ValueError(f"method {self.name!r} replays a memory: it needs a positive buffer_size, got {buffer_size}")
