@@ -6,8 +6,10 @@ Runs the simulator of this checkout and, with ``--base``, that of another checko
 other), with the params of this checkout. Prints per scenario and simulator: wall seconds of
 ``simulate_scenario`` (train and val; route building included, interpreter start-up and imports
 not), the share of training frames with two overlapping car footprints (oriented boxes at 90 %),
-the yaw rate's p99 and the p99 of its change per frame, and the share of the routing graph's
-entry-exit lanelets that carry traffic (:mod:`pipeline.sim.quality`), then the total time ratio.
+the yaw rate's p99 and the p99 of its change per frame, the share of the routing graph's
+entry-exit lanelets that carry traffic, the share of steps braking at 4 and at 5.5 m/s^2 or more, and
+the smallest share of a wide lanelet's room that the cars spread over (:mod:`pipeline.sim.quality`),
+then the total time ratio.
 The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
 
     python benchmarks/bench_simulate.py --base /tmp/sim-base --base-own-params
@@ -66,16 +68,24 @@ def _run(checkout: Path, maps_dir: Path, scenario: str, counts: tuple[int, int],
 def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
     from pipeline.data.interaction import read_tracks
     from pipeline.data.maps import load_scenario_map
-    from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
+    from pipeline.sim.quality import (
+        braking_shares, lanelet_coverage, lateral_spread, overlap_share, stopped_share_by_quarter, yaw_rate_stats,
+    )
 
     df = read_tracks(out / "train" / f"{scenario}_train.csv")
+    lmap = load_scenario_map(maps_dir, scenario)
     stats = yaw_rate_stats(df)
+    braking = braking_shares(df, (4.0, 5.5))
+    spread = [v["share"] for v in lateral_spread(df, lmap, scenario).values()]
     return {
         "overlap": overlap_share(df),
         "yaw_p99": stats["yaw_rate_p99"],
         "yaw_change_p99": stats["yaw_change_p99"],
-        "coverage": float(lanelet_coverage(df, load_scenario_map(maps_dir, scenario), scenario)["share"]),
+        "coverage": float(lanelet_coverage(df, lmap, scenario)["share"]),
         "stopped": stopped_share_by_quarter(df),
+        "brake4": braking[4.0],
+        "brake55": braking[5.5],
+        "spread_min": min(spread) if spread else float("nan"),
     }
 
 
@@ -100,7 +110,8 @@ def main(
     tasks = [t for t in PAPER_STREAM.tasks if not only or t.short in only]
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
-    columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4")
+    columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4", "brake≥4 %", "brake≥5.5 %",
+               "spread min")
     table = Table("task", *[f"{label} {col}" for label, _ in sims for col in columns])
     totals = {label: 0.0 for label, _ in sims}
     with tempfile.TemporaryDirectory() as tmp:
@@ -118,7 +129,8 @@ def main(
                 totals[label] += seconds
                 q = _quality(out, maps_dir, t.scenario)
                 cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",
-                          f"{100 * q['coverage']:.0f}", f"{100 * q['stopped'][0]:.0f}→{100 * q['stopped'][3]:.0f}"]
+                          f"{100 * q['coverage']:.0f}", f"{100 * q['stopped'][0]:.0f}→{100 * q['stopped'][3]:.0f}",
+                          f"{100 * q['brake4']:.2f}", f"{100 * q['brake55']:.2f}", f"{q['spread_min']:.2f}"]
             table.add_row(t.short, *cells)
             console.print(f"{t.short} done", highlight=False)
     console.print(table)

@@ -1,5 +1,5 @@
 """Quality measures (pipeline.sim.quality) on hand-made tracks: footprint overlap, yaw-rate spikes,
-lanelet coverage."""
+lanelet coverage, lateral spread over wide lanelets, hard braking."""
 from __future__ import annotations
 
 import lanelet2
@@ -10,8 +10,12 @@ import pytest
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.quality import (
     MIN_COVERAGE_LENGTH,
+    CAR_WIDTH,
     boxes_overlap,
+    braking_shares,
     lanelet_coverage,
+    lanelet_width,
+    lateral_spread,
     overlap_share,
     route_lanelets,
     stopped_share_by_quarter,
@@ -73,8 +77,46 @@ def test_lanelet_coverage_of_one_route() -> None:
     assert cov["n_lanelets"] == len(long_enough) and 0 < cov["share"] < 1
 
 
-
 def test_stopped_share_by_quarter_follows_case_order() -> None:
     # 8 cases, one row each: the first four move, the last four stand.
     df = pl.DataFrame({"case_id": [float(c) for c in range(1, 9)], "vx": [5.0] * 4 + [0.1] * 4, "vy": [0.0] * 8})
     assert stopped_share_by_quarter(df.sample(fraction=1.0, shuffle=True, seed=1)) == [0.0, 0.0, 1.0, 1.0]
+
+
+def _along(ll: lanelet2.core.ConstLanelet, offsets: np.ndarray) -> list[tuple]:
+    """One car per offset (m, + left), each driving the lanelet's centreline shifted by its offset."""
+    c = np.array([(p.x, p.y) for p in ll.centerline])
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(c, axis=0).T))])
+    u = np.linspace(0.05, 0.95, 60) * cum[-1]
+    xy = np.column_stack([np.interp(u, cum, c[:, 0]), np.interp(u, cum, c[:, 1])])
+    psi = np.unwrap(np.arctan2(*np.gradient(xy, axis=0).T[::-1]))
+    normal = np.column_stack([-np.sin(psi), np.cos(psi)])
+    return [(1.0, k + 1, f + 1, *(xy[f] + d * normal[f]), 5 * np.cos(psi[f]), 5 * np.sin(psi[f]), float(psi[f]), 4.5, 1.8)
+            for k, d in enumerate(offsets) for f in range(len(u))]
+
+
+def test_lateral_spread_measures_how_much_of_a_wide_lanelet_the_cars_use() -> None:
+    sc = "DR_USA_Roundabout_FT"
+    lmap = load_scenario_map(MAPS, sc)
+    ll = max(route_lanelets(lmap, sc), key=lanelet_width)
+    width = lanelet_width(ll)
+    assert width > 5.0  # FT's ring is about two lanes wide
+    # 21 cars at offsets -1..1 m: the 5th-95th percentile range is 1.8 m, whichever the lanelet's direction
+    spread = lateral_spread(_frame(_along(ll, np.linspace(-1.0, 1.0, 21))), lmap, sc)[ll.id]
+    assert spread["spread"] == pytest.approx(1.8, abs=0.1)
+    assert spread["share"] == pytest.approx(spread["spread"] / (width - CAR_WIDTH))
+    on_line = lateral_spread(_frame(_along(ll, np.zeros(21))), lmap, sc)[ll.id]
+    assert on_line["spread"] < 0.05
+    # fewer frames than min_frames: not measured
+    assert ll.id not in lateral_spread(_frame(_along(ll, np.zeros(2))), lmap, sc)
+
+
+def test_braking_shares_count_decelerating_steps_within_a_track() -> None:
+    # 11 frames, 10 steps: 3 brake at 5 m/s^2 (0.5 m/s per frame), 1 at 6 m/s^2, the rest keep the speed
+    speeds = [10.0, 9.5, 9.0, 8.5, 7.9, 7.9, 7.9, 7.9, 7.9, 7.9, 7.9]
+    rows = [(1.0, 1, f + 1, 0.0, 0.0, v, 0.0, 0.0, 4.5, 1.8) for f, v in enumerate(speeds)]
+    # a second track that starts slow is no deceleration of the first; a gap of frames is no step
+    rows += [(1.0, 2, f + 1, 0.0, 0.0, 1.0, 0.0, 0.0, 4.5, 1.8) for f in range(11)]
+    rows += [(1.0, 3, f, 0.0, 0.0, v, 0.0, 0.0, 4.5, 1.8) for f, v in ((1, 9.0), (5, 1.0))]
+    shares = braking_shares(_frame(rows))
+    assert shares[4.0] == pytest.approx(4 / 20) and shares[5.5] == pytest.approx(1 / 20)

@@ -4,7 +4,9 @@
   overlap (separating-axis test on boxes shrunk to ``shrink`` of length and width);
 * :func:`yaw_rate_stats`: percentiles of the yaw rate and of its frame-to-frame change;
 * :func:`stopped_share_by_quarter`: share of standing cars per quarter of the cases (gridlock);
-* :func:`lanelet_coverage`: which lanelets on an entry-exit route of the routing graph carry traffic.
+* :func:`lanelet_coverage`: which lanelets on an entry-exit route of the routing graph carry traffic;
+* :func:`lateral_spread`: how far the cars spread over the width of the wide lanelets;
+* :func:`braking_shares`: share of steps that brake at 4 or 5.5 m/s^2 or more.
 
 Input frames have the INTERACTION columns (``case_id, track_id, frame_id, x, y, vx, vy, psi_rad,
 length, width``; map frame, metres, m/s, radians, frames 0.1 s apart).
@@ -15,6 +17,7 @@ import lanelet2
 import numpy as np
 import polars as pl
 from matplotlib.path import Path as MplPath
+from scipy.spatial import cKDTree
 
 from pipeline.sim.routes import DIRECTION_SPLIT, vehicle_rules
 
@@ -138,25 +141,18 @@ def _mean_heading(ll: lanelet2.core.ConstLanelet) -> float:
     return float(np.arctan2(d[:, 1].sum(), d[:, 0].sum()))
 
 
-def lanelet_track_counts(
-    df: pl.DataFrame,
-    lanelets: list[lanelet2.core.ConstLanelet],
-    max_heading_diff: float = np.pi / 4,
-    every: int = 1,
-    min_samples: int = 3,
-) -> dict[int, int]:
-    """Number of distinct tracks per lanelet id that drive on it.
+def _assign_lanelets(
+    xy: np.ndarray, psi: np.ndarray, lanelets: list[lanelet2.core.ConstLanelet], max_heading_diff: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per position (``xy`` [N, 2] m, heading ``psi`` rad): the index in ``lanelets`` of the lanelet it drives on
+    (-1: none) and its signed lateral offset from that lanelet's centreline (m, + left of the driving direction).
 
-    Every ``every``-th frame of a track is assigned to the lanelet, among those whose polygon holds
-    the car's centre with the heading within ``max_heading_diff`` (rad) of the local centreline
-    direction, whose centreline is nearest (overlapping intersection lanelets go to the one driven).
-    A track counts for a lanelet with at least ``min_samples`` assigned frames."""
-    d = df.filter(pl.col("frame_id") % every == 0)
-    xy = d.select("x", "y").to_numpy()
-    psi = d["psi_rad"].to_numpy()
-    track = d.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy()
+    Among the lanelets whose polygon holds the position with the heading within ``max_heading_diff`` of the
+    local centreline direction, the one whose centreline is nearest (overlapping intersection lanelets go to
+    the one driven)."""
     best_dist = np.full(len(xy), np.inf)
     best_ll = np.full(len(xy), -1, dtype=np.int64)
+    offset = np.full(len(xy), np.nan)
     for k, ll in enumerate(lanelets):
         poly = np.array([(p.x, p.y) for p in ll.polygon2d()])
         lo, hi = poly.min(0), poly.max(0)
@@ -173,14 +169,89 @@ def lanelet_track_counts(
         near = np.argmin(dist, axis=1)
         seg_dir = np.arctan2(seg[:, 1], seg[:, 0])[near]
         ok = np.abs(np.angle(np.exp(1j * (psi[inside] - seg_dir)))) < max_heading_diff
-        dmin = dist[np.arange(len(inside)), near]
+        rows = np.arange(len(inside))
+        dmin = dist[rows, near]
+        side = np.sign(seg[near, 0] * rel[rows, near, 1] - seg[near, 1] * rel[rows, near, 0])
         better = ok & (dmin < best_dist[inside])
         best_dist[inside[better]], best_ll[inside[better]] = dmin[better], k
+        offset[inside[better]] = (side * dmin)[better]
+    return best_ll, offset
+
+
+def lanelet_track_counts(
+    df: pl.DataFrame,
+    lanelets: list[lanelet2.core.ConstLanelet],
+    max_heading_diff: float = np.pi / 4,
+    every: int = 1,
+    min_samples: int = 3,
+) -> dict[int, int]:
+    """Number of distinct tracks per lanelet id that drive on it.
+
+    Every ``every``-th frame of a track is assigned to the lanelet it drives on (:func:`_assign_lanelets`).
+    A track counts for a lanelet with at least ``min_samples`` assigned frames."""
+    d = df.filter(pl.col("frame_id") % every == 0)
+    track = d.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy()
+    best_ll, _ = _assign_lanelets(d.select("x", "y").to_numpy(), d["psi_rad"].to_numpy(), lanelets, max_heading_diff)
     out = {}
     for k, ll in enumerate(lanelets):
         tr, n = np.unique(track[best_ll == k], return_counts=True)
         out[ll.id] = int((n >= min_samples).sum())
     return out
+
+
+def lanelet_width(ll: lanelet2.core.ConstLanelet, step: float = 0.5) -> float:
+    """Median drivable width of a lanelet (m): left-bound to right-bound distance through its centreline points."""
+    def dense(ls: lanelet2.core.ConstLineString3d) -> np.ndarray:
+        pts = np.array([(p.x, p.y) for p in ls])
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        u = np.append(np.arange(0.0, cum[-1], step), cum[-1])
+        return np.column_stack([np.interp(u, cum, pts[:, 0]), np.interp(u, cum, pts[:, 1])])
+
+    centre = dense(ll.centerline)
+    left, _ = cKDTree(dense(ll.leftBound)).query(centre)
+    right, _ = cKDTree(dense(ll.rightBound)).query(centre)
+    return float(np.median(left + right))
+
+
+#: Lanelets wider than this (m) are ones a driver may use the width of: :func:`lateral_spread` measures them.
+WIDE_LANELET = 5.0
+#: The width (m) of a car, taken off a lanelet's width in :func:`lateral_spread`'s target.
+CAR_WIDTH = 2.0
+
+
+def lateral_spread(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: str, min_width: float = WIDE_LANELET,
+                   min_frames: int = 200) -> dict[int, dict[str, float]]:
+    """How the cars spread over the width of each route lanelet wider than ``min_width`` m (:func:`route_lanelets`,
+    :func:`lanelet_width`) that holds at least ``min_frames`` frames: its width, the 5th-95th percentile range
+    ``spread`` of the cars' lateral offsets from its centreline (m) and ``share`` = spread / (width -
+    :data:`CAR_WIDTH`), the part of the room a car's centre has that the traffic uses (real drivers in a
+    two-lane-wide ring: well over half)."""
+    wide = [ll for ll in route_lanelets(lmap, scenario) if lanelet_width(ll) > min_width]
+    if not wide:
+        return {}
+    best_ll, offset = _assign_lanelets(df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy(), wide, np.pi / 4)
+    out = {}
+    for k, ll in enumerate(wide):
+        mine = offset[best_ll == k]
+        if len(mine) < min_frames:
+            continue
+        width = lanelet_width(ll)
+        p5, p95 = np.percentile(mine, [5, 95])
+        out[ll.id] = {"width": width, "spread": float(p95 - p5), "share": float((p95 - p5) / (width - CAR_WIDTH)),
+                      "frames": int(len(mine))}
+    return out
+
+
+def braking_shares(df: pl.DataFrame, thresholds: tuple[float, ...] = (4.0, 5.5)) -> dict[float, float]:
+    """Share (0..1) of the steps between consecutive frames of a track that decelerate at ``threshold`` m/s^2 or
+    more, per threshold (speed: the norm of (vx, vy))."""
+    d = df.sort("case_id", "track_id", "frame_id")
+    track = d.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy()
+    frame = d["frame_id"].to_numpy()
+    speed = np.hypot(d["vx"].to_numpy(), d["vy"].to_numpy())
+    same = (track[1:] == track[:-1]) & (np.diff(frame) == 1)
+    decel = -np.diff(speed)[same] / FRAME_DT
+    return {t: float((decel >= t).mean()) if len(decel) else 0.0 for t in thresholds}
 
 
 #: Lanelets shorter than this (m) are connector stubs (lane-change and split joints, 0.1-1.4 m on
