@@ -293,9 +293,12 @@ def _matrix(data: dict[str, Any], metric: Metric, path: Path, n: int) -> np.ndar
 def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, method: str, names: tuple[str, ...],
                   known: dict[str, int]) -> None:
     """Every group summary is a finite number (or null where undefined) and equals what the run's R matrices
-    give (:func:`pipeline.train.metrics.group_summary`): a hand-edited summary or matrix is named. Joint's BWT is
-    null (Joint learns every task at once: it has no backward transfer)."""
+    give (:func:`pipeline.train.metrics.group_summary`): a hand-edited summary or matrix is named. The BWT is
+    null for a run mode that learns every task at once (the registry's ``joint``: it has no backward transfer)."""
+    from pipeline.train.learners import get_method
     from pipeline.train.metrics import group_summary  # torch: only when runs are read (aggregate)
+
+    joint = get_method(method).joint
 
     if not isinstance(groups, dict):
         raise MissingRunError(f"{path}: 'groups' is {clip(groups)}; expected a mapping of group summaries")
@@ -311,7 +314,7 @@ def _check_groups(groups: Any, matrices: dict[str, np.ndarray], path: Path, meth
             if metric not in names:
                 raise MissingRunError(f"{where}: not a metric (expected {', '.join(names)})")
             if value is None:
-                if not (method == "joint" and metric.endswith("_bwt")) and math.isfinite(expected[group][metric]):
+                if not (joint and metric.endswith("_bwt")) and math.isfinite(expected[group][metric]):
                     raise MissingRunError(f"{where} is null, but the R matrices give {expected[group][metric]:.6g}")
                 continue
             if not _number(value):
