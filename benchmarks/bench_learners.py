@@ -85,9 +85,12 @@ def main(
     raster_resolution: float = typer.Option(0.0, "--raster-resolution", help="m/pixel (default: params "
                                             "preprocess.raster_resolution); 1.0 gives the paper profile's step cost."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (2 on a busy 2-core machine: OpenMP spin-waits dominate)."),
+    onednn: bool = typer.Option(False, "--onednn/--no-onednn", help="oneDNN convolutions (the runs train without: "
+                                "pipeline.train.run.deterministic)."),
 ) -> None:
     """Print the table of median step times and ratios to Vanilla."""
     torch.set_num_threads(threads)
+    torch.backends.mkldnn.enabled = onednn
     p = load_params(params)
     cfg = _Train(**{k: get(p, f'train.{k}') for k in ('lr', 'batch_size')},
                  **{k: get(p, f'methods.h2c.{k}') for k in ('alpha', 'beta', 'replay_batch', 'compare')})

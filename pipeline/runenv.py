@@ -12,9 +12,10 @@ the stage's:
   numeric libraries pick by CPU, so that an AVX-512 machine computes what an AVX2 one does:
   OpenBLAS (numpy's and scipy's BLAS/LAPACK: its kernel choice per CPU is what changed the
   simulated ZS0 tracks on another machine), numpy's own SIMD dispatch (AVX-512 groups off),
-  ATen's vectorised kernels, oneDNN's convolutions and MKL's GEMM (conditional numerical
-  reproducibility). Off x86-64 (or without AVX2) only the thread and hash-seed settings are
-  pinned: bit-identity across machines is then not claimed.
+  ATen's vectorised kernels, oneDNN's ISA, and MKL's GEMM (conditional numerical reproducibility,
+  its cross-vendor branch). Training also runs without oneDNN (:func:`pipeline.train.run.deterministic`).
+  Off x86-64 (or without AVX2) only the thread and hash-seed settings are pinned: bit-identity across
+  machines is then not claimed.
 
 :func:`pin_stage` re-executes a stage started as a program (``python -m pipeline.stages.<name>``)
 when its environment differs, before numpy or torch are imported: glibc reads its allocator
@@ -48,7 +49,10 @@ X86_AVX2: dict[str, str] = {
     "ATEN_CPU_CAPABILITY": "avx2",  # torch's vectorised CPU kernels
     "ONEDNN_MAX_CPU_ISA": "AVX2",  # torch's oneDNN (mkldnn) convolutions
     "DNNL_MAX_CPU_ISA": "AVX2",  # the same, oneDNN's older name
-    "MKL_CBWR": "AVX2",  # MKL's conditional numerical reproducibility branch (torch's GEMM)
+    # MKL's conditional numerical reproducibility branch (torch's GEMM): SSE2 without the approximate
+    # reciprocals, the branch Intel gives for Intel and non-Intel CPUs alike (its AVX2 branch is Intel-only: on an
+    # AMD EPYC, MKL_CBWR=AVX2 ran MKL's automatic branch and every training number differed from an Intel Xeon's)
+    "MKL_CBWR": "COMPATIBLE",
 }
 
 

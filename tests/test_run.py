@@ -27,6 +27,7 @@ from pipeline.train.run import (
     TrainConfig,
     _units,
     check_method,
+    deterministic,
     load_stream,
     task_of,
     with_sample_ids,
@@ -115,6 +116,7 @@ def test_run_writes_metrics_buffer_run_and_checkpoint(tmp_path: Path) -> None:
     assert env["torch"] == torch.__version__.split("+")[0] or env["torch"].startswith(torch.__version__.split("+")[0])
     assert {"python", "numpy", "polars", "lanelet2", "device", "torch_cpu_capability", "pinned"} <= set(env)
     assert "OMP_NUM_THREADS" in env["pinned"]
+    assert env["onednn"] is False  # the run trained without oneDNN (deterministic())
     # nothing that varies between identical runs: DVC hashes run.json
     assert "wall_time_s" not in run and "git_commit" not in json.dumps(run) and "hostname" not in json.dumps(run).lower()
 
@@ -361,3 +363,12 @@ def test_joint_has_no_backward_transfer_even_when_its_groups_fill_every_row(tmp_
     assert summary["rows_done"] == [0, 1] and summary["R_FDE"][0][0] is not None
     assert all(v is None for g in summary["groups"].values() for k, v in g.items() if k.endswith("_bwt"))
     assert summary["groups"]["II"]["fde_avg"] is not None
+
+
+def test_deterministic_trains_without_onednn_and_restores_the_settings() -> None:
+    """oneDNN picks its blocking by the CPU's caches: runs convolve without it, and the caller's settings return."""
+    before = (torch.backends.mkldnn.enabled, torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
+    with deterministic(1):
+        assert not torch.backends.mkldnn.enabled and torch.get_num_threads() == 1
+        assert torch.are_deterministic_algorithms_enabled()
+    assert (torch.backends.mkldnn.enabled, torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before

@@ -35,7 +35,7 @@ from pipeline.report.tracks import figure_title as tracks_title
 from pipeline.tasks import Stream, Task
 from pipeline.train.metrics import fde
 from pipeline.train.model import HeatmapPredictor, ModelConfig, decode_endpoints
-from pipeline.train.run import SNAPSHOT_DIR, TrainParams
+from pipeline.train.run import SNAPSHOT_DIR, TrainParams, deterministic
 
 REPORTS = Path("reports")
 
@@ -212,7 +212,7 @@ def write_case_study(params: dict[str, Any], results: Results, path: Path, sourc
                     model = HeatmapPredictor(model_cfg, case["raster"].shape[1])
                     model.load_state_dict(torch.load(snap, map_location="cpu", weights_only=True))
                     models[(method, k)] = model.eval()
-                with torch.no_grad():
+                with torch.no_grad(), deterministic(1):  # the kernels of the runs (no oneDNN)
                     logits = models[(method, k)](case)
                 ends = decode_endpoints(logits)
                 row_panels.append({"heatmap": torch.sigmoid(logits[0]).numpy(), "endpoints": ends[0].numpy(),

@@ -245,16 +245,22 @@ def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
 
 @contextlib.contextmanager
 def deterministic(threads: int) -> Iterator[None]:
-    """Deterministic kernels where torch has them and a fixed CPU thread count (float reductions
-    depend on it) for the duration of the block; the previous settings are restored afterwards."""
+    """Deterministic kernels where torch has them, a fixed CPU thread count (float reductions depend on it)
+    and no oneDNN on the CPU for the duration of the block; the previous settings are restored afterwards.
+
+    oneDNN's convolutions choose their blocking from the CPU's cache sizes, so their sums may run in another
+    order on another CPU at the same ISA; without oneDNN, torch convolves by im2col and MKL's GEMM, which
+    :mod:`pipeline.runenv` pins to MKL's cross-vendor branch (``MKL_CBWR=COMPATIBLE``)."""
     previous = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(),
-                torch.is_deterministic_algorithms_warn_only_enabled())
+                torch.is_deterministic_algorithms_warn_only_enabled(), torch.backends.mkldnn.enabled)
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.set_num_threads(threads)
+    torch.backends.mkldnn.enabled = False  # (torch.backends.mkldnn.flags() warns about TF32 on Intel GPUs)
     try:
         yield
     finally:
+        torch.backends.mkldnn.enabled = previous[3]
         torch.set_num_threads(previous[0])
         torch.use_deterministic_algorithms(previous[1], warn_only=previous[2])
 
@@ -296,6 +302,7 @@ def environment(device: torch.device) -> dict[str, Any]:
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "torch_threads": torch.get_num_threads(),
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "onednn": bool(torch.backends.mkldnn.enabled),  # False inside deterministic()
         "pinned": pinned_settings(),
     }
 
