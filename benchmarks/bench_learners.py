@@ -24,7 +24,6 @@ import random
 import statistics
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import torch
 import typer
@@ -34,7 +33,7 @@ from rich.table import Table
 from h2c.buffers import separation_scores_from_gram
 from h2c.grads import sample_grads
 from h2c.interface import Batch, Learner, concat
-from pipeline.train.learners import make_learner
+from pipeline.train.learners import get_method, make_learner
 from pipeline.train.model import HeatmapPredictor, ModelConfig, resolve_device, task_loss
 from pipeline.params import get, load_params
 from pipeline.data.raster import patch_shape
@@ -59,17 +58,6 @@ def random_batch(n: int, start: int, shape: tuple[int, int, int], agents: int, g
     }
 
 
-class _Train(NamedTuple):
-    """The ``train:`` keys a learner step depends on."""
-
-    lr: float
-    batch_size: int
-    alpha: float
-    beta: float
-    replay_batch: int
-    compare: int
-
-
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -92,25 +80,22 @@ def main(
     torch.set_num_threads(threads)
     torch.backends.mkldnn.enabled = onednn
     p = load_params(params)
-    cfg = _Train(**{k: get(p, f'train.{k}') for k in ('lr', 'batch_size')},
-                 **{k: get(p, f'methods.h2c.{k}') for k in ('alpha', 'beta', 'replay_batch', 'compare')})
+    lr, bs, compare = float(get(p, "train.lr")), int(get(p, "train.batch_size")), int(get(p, "methods.h2c.compare"))
     model_cfg = ModelConfig.from_params(p) if "model" in p else ModelConfig()
     shape = patch_shape(raster_resolution or float(get(p, "preprocess.raster_resolution")))
     agents = int(get(p, "preprocess.max_agents"))
     dev = resolve_device(device)
     names = ["vanilla", *[m for m in methods.split(",") if m and m != "vanilla"]]
     g = torch.Generator().manual_seed(0)
-    bs = cfg.batch_size
     pool = [{k: v.to(dev) for k, v in random_batch(bs, i * bs, shape, agents, g).items()} for i in range(32)]
 
     torch.manual_seed(0)
     model = HeatmapPredictor(model_cfg, shape[0]).to(dev)
     learners: dict[str, Learner] = {}
     for name in names:
-        learners[name] = make_learner(
-            name, copy.deepcopy(model), task_loss, lr=cfg.lr, generator=torch.Generator().manual_seed(1),
-            buffer_size=buffer_size, alpha=cfg.alpha, beta=cfg.beta, replay_batch=cfg.replay_batch, compare=cfg.compare,
-        )
+        settings = get_method(name).parse_settings((p.get("methods") or {}).get(name), str(params))  # params.yaml's
+        learners[name] = make_learner(name, copy.deepcopy(model), task_loss, lr=lr, generator=torch.Generator().manual_seed(1),
+                                      buffer_size=buffer_size, settings=settings)
     console = Console()
     console.print(f"filling buffers of {buffer_size} ({len(names)} methods, device {dev}, {threads} threads) ...")
     fill_steps = -(-buffer_size // bs) + 1  # H2C halves its memory; reservoir buffers fill in order
@@ -123,7 +108,7 @@ def main(
     times: dict[str, list[float]] = {name: [] for name in [*names, "scoring"]}
     cpu: dict[str, list[float]] = {name: [] for name in [*names, "scoring"]}
     scorer = learners["vanilla"].model
-    memory = random_batch(cfg.compare, 2 * 10**6, shape, agents, g)
+    memory = random_batch(compare, 2 * 10**6, shape, agents, g)
     order = [*names, "scoring"]
     for r in range(warmup + steps):
         batch = pool[r % len(pool)]
@@ -147,7 +132,7 @@ def main(
         table.add_column(column, justify="right")
     for name in [*names, "scoring"]:
         med, cpu_med = statistics.median(times[name]), statistics.median(cpu[name])
-        label = name if name != "scoring" else f"scoring ({bs} new + B={cfg.compare})"
+        label = name if name != "scoring" else f"scoring ({bs} new + B={compare})"
         table.add_row(label, f"{1e3 * med:.1f}", f"{med / base:.2f}", f"{1e3 * cpu_med:.1f}", f"{cpu_med / cpu_base:.2f}")
     console.print(table)
 
