@@ -30,6 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.params import get, load_params
+from pipeline.sim.config import STAGE_KEYS
 from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,7 +102,7 @@ def main(
 ) -> None:
     """Time and score the simulator(s) on every scenario of ``profile``."""
     p = load_params(params)
-    knobs = lambda q: {k: v for k, v in get(q, "simulate").items() if k not in ("out_dir", "seed", "profile", "profiles")}  # noqa: E731
+    knobs = lambda q: {k: v for k, v in get(q, "simulate").items() if k not in STAGE_KEYS}  # noqa: E731
     section = knobs(p)
     sections = {"new": section, "old": knobs(load_params(base / "params.yaml")) if base and base_own_params else section}
     counts = get(p, f"simulate.profiles.{profile}")

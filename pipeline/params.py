@@ -297,10 +297,6 @@ class DataParams(Section):
     samples_dir: PathStr  # <samples_dir>/{train,val}/<SCENARIO>.parquet
 
 
-#: The keys of params.yaml's ``data:`` section (each a path).
-DATA_KEYS: tuple[str, ...] = tuple(DataParams.model_fields)
-
-
 def check_data_section(params: dict[str, Any], source: str = "params.yaml") -> DataParams:
     """The ``data:`` section, checked (:class:`DataParams`)."""
     return parse(DataParams, params, "data", source)

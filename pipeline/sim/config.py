@@ -65,7 +65,13 @@ class SimConfig:
         if not isinstance(section, dict):
             raise ParamsError(f"{source}: simulate is {clip(section)}; expected a mapping")
         knobs = parse_value(SimKnobs, {k: v for k, v in section.items() if k not in STAGE_KEYS}, "simulate", source)
-        kw = {name: value for name, value in knobs if value is not None}
+        return cls.from_knobs(knobs, source, task)
+
+    @classmethod
+    def from_knobs(cls, knobs: Any, source: str = "params.yaml", task: str | None = None) -> SimConfig:
+        """Config from checked knobs (a :class:`SimKnobs`, or the :class:`SimulateParams` it is part of); omitted
+        knobs keep their defaults, a per-task ``arrival_rate`` is resolved for ``task``."""
+        kw = {name: getattr(knobs, name) for name in SimKnobs.model_fields if getattr(knobs, name) is not None}
         if isinstance(kw.get("arrival_rate"), dict):
             rates = kw["arrival_rate"]
             if task is None or task not in rates:

@@ -226,7 +226,8 @@ def lateral_spread(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: s
     ``spread`` of the cars' lateral offsets from its centreline (m) and ``share`` = spread / (width -
     :data:`CAR_WIDTH`), the part of the room a car's centre has that the traffic uses (real drivers in a
     two-lane-wide ring: well over half)."""
-    wide = [ll for ll in route_lanelets(lmap, scenario) if lanelet_width(ll) > min_width]
+    widths = {ll.id: lanelet_width(ll) for ll in route_lanelets(lmap, scenario)}
+    wide = [lmap.laneletLayer[lid] for lid, width in widths.items() if width > min_width]
     if not wide:
         return {}
     best_ll, offset = _assign_lanelets(df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy(), wide, np.pi / 4)
@@ -235,7 +236,7 @@ def lateral_spread(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: s
         mine = offset[best_ll == k]
         if len(mine) < min_frames:
             continue
-        width = lanelet_width(ll)
+        width = widths[ll.id]
         p5, p95 = np.percentile(mine, [5, 95])
         out[ll.id] = {"width": width, "spread": float(p95 - p5), "share": float((p95 - p5) / (width - CAR_WIDTH)),
                       "frames": int(len(mine))}

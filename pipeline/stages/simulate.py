@@ -23,7 +23,7 @@ from rich.console import Console
 from pipeline.errors import clean_errors
 from pipeline.data.interaction import write_tracks
 from pipeline.data.maps import load_scenario_map
-from pipeline.params import DataParams, field_value, get, parse, stage_params
+from pipeline.params import DataParams, field_value, parse, stage_params
 from pipeline.progress import progress_bar
 from pipeline.sim.output import claim_out_dir
 from pipeline.sim.config import SimConfig, SimulateParams
@@ -53,7 +53,7 @@ def main(
     else:
         shorts = {t.scenario: t.short for t in Stream.from_params(p, source).tasks}
     scenarios = list(shorts)
-    configs = {sc: SimConfig.from_params(get(p, "simulate", source), source, shorts[sc]) for sc in scenarios}
+    configs = {sc: SimConfig.from_knobs(section, source, shorts[sc]) for sc in scenarios}
     counts = {sc: section.counts(shorts[sc], source) for sc in scenarios}
     out_dir = Path(section.out_dir)
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written

@@ -112,10 +112,6 @@ class TrainParams(Section):
     threads: Number(integer=True, low=1, high=os.cpu_count() or 1)
 
 
-#: Every key of params.yaml ``train:``.
-TRAIN_KEYS: tuple[str, ...] = tuple(TrainParams.model_fields)
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """The training protocol (params.yaml ``train:``) and one method's settings (``methods.<method>:``).

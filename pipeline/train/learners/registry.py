@@ -48,10 +48,6 @@ class Setting:
     high: float | None = None
     help: str = ""
 
-    def describe(self) -> str:
-        bound = f"{'>' if self.low_open else '>='} {self.low:g}" + (f" and <= {self.high:g}" if self.high is not None else "")
-        return f"{'an integer' if self.kind is int else 'a number'} {bound}"
-
     @property
     def annotation(self) -> Any:
         """The setting's type for its method's params model (:class:`pipeline.params.Section`)."""
