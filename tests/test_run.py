@@ -151,9 +151,12 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path, method: str, mon
         assert (tmp_path / "full" / name).read_text() == (tmp_path / "resumed" / name).read_text()
 
 
-def test_resume_restores_the_snapshots_dvc_removed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("killed_row", [1, 2])
+def test_resume_restores_the_snapshots_dvc_removed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   killed_row: int) -> None:
     """``dvc repro`` deletes a killed stage's snapshots/ before rerunning it: the resumed run rewrites
-    the snapshots of the tasks done before the kill, byte for byte; a fresh start drops stale files."""
+    the snapshots of the tasks done before the kill, byte for byte (killed in task 3, the checkpoint of
+    task 2 holds task 1's weights, not the weights trained since); a fresh start drops stale files."""
     def run_in(out: Path) -> Run:
         run = make_run(out, stream=fake_stream(3))
         run.snapshots = frozenset({1, 3})
@@ -162,12 +165,12 @@ def test_resume_restores_the_snapshots_dvc_removed(tmp_path: Path, monkeypatch: 
     run_in(tmp_path / "full").execute()
     original = Run._evaluate
 
-    def killed_in_task_2(self: Run, model: torch.nn.Module, row: int) -> None:
-        if row == 1:
+    def killed(self: Run, model: torch.nn.Module, row: int) -> None:
+        if row == killed_row:
             raise KeyboardInterrupt
         original(self, model, row)
 
-    monkeypatch.setattr(Run, "_evaluate", killed_in_task_2)
+    monkeypatch.setattr(Run, "_evaluate", killed)
     with pytest.raises(KeyboardInterrupt):
         run_in(tmp_path / "resumed").execute()
     monkeypatch.setattr(Run, "_evaluate", original)

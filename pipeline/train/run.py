@@ -592,7 +592,9 @@ class Run:
                 self.composition.append(self._composition(learner, unit.row))
                 if unit.row + 1 in self.snapshots:
                     name = f"model_T{unit.row + 1}.pt"
-                    self.snapshot_weights[name] = {k: t.detach().cpu() for k, t in learner.model.state_dict().items()}
+                    # a copy: on the CPU .cpu() is the live parameter, which later tasks train in place (the
+                    # checkpoint keeps these weights for a resumed run to write the snapshot again)
+                    self.snapshot_weights[name] = {k: t.detach().cpu().clone() for k, t in learner.model.state_dict().items()}
                     save_tensors(self.snapshot_weights[name], self.out_dir / SNAPSHOT_DIR / name)
                 save_tensors(self._checkpoint_state(learner, k + 1), self.out_dir / CHECKPOINT)
                 summary = self._write_outputs(k + 1, env)
