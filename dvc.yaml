@@ -187,6 +187,10 @@ stages:
       - pipeline/report/tracks.py
       - pipeline/report/aggregate.py
       - pipeline/train/model.py
+      - pipeline/train/run.py
+      - pipeline/train/metrics.py
+      - pipeline/data/loader.py
+      - pipeline/data/frames.py
       - pipeline/stages/aggregate.py
       - pipeline/tasks.py
       - pipeline/metric.py

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pyarrow as pa
@@ -375,3 +377,21 @@ def test_deterministic_trains_without_onednn_and_restores_the_settings() -> None
         assert not torch.backends.mkldnn.enabled and torch.get_num_threads() == 1
         assert torch.are_deterministic_algorithms_enabled()
     assert (torch.backends.mkldnn.enabled, torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before
+
+
+def test_deterministic_sets_torchs_flag_without_loading_the_compiler() -> None:
+    """The block turns on torch's deterministic algorithms (warn-only) as ``torch.use_deterministic_algorithms``
+    does, and restores them, without importing Inductor or TorchDynamo (seconds of every training process)."""
+    code = (
+        "import sys, torch\n"
+        "from pipeline.train.run import deterministic\n"
+        "assert not torch.are_deterministic_algorithms_enabled()\n"
+        "with deterministic(1):\n"
+        "    assert torch.are_deterministic_algorithms_enabled()\n"
+        "    assert torch.is_deterministic_algorithms_warn_only_enabled()\n"
+        "assert not torch.are_deterministic_algorithms_enabled()\n"
+        "print(sorted(m for m in ('torch._inductor.config', 'torch._dynamo') if m in sys.modules))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

@@ -54,6 +54,7 @@ import platform
 import resource
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -239,6 +240,16 @@ def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
     return int(np.random.SeedSequence([seed, purpose, index]).generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
+def _set_deterministic_algorithms(mode: bool, warn_only: bool) -> None:
+    """``torch.use_deterministic_algorithms(mode, warn_only=warn_only)`` without its import of Inductor's config,
+    which loads TorchDynamo: 1.5-2 s of every training process, for a compiler that no run uses. The flag it sets
+    is the same; Inductor's copy is set too when a caller has already imported Inductor."""
+    inductor = sys.modules.get("torch._inductor.config")
+    if inductor is not None:
+        inductor.deterministic = mode
+    torch._C._set_deterministic_algorithms(mode, warn_only=warn_only)
+
+
 @contextlib.contextmanager
 def deterministic(threads: int) -> Iterator[None]:
     """Deterministic kernels where torch has them, a fixed CPU thread count (float reductions depend on it)
@@ -250,7 +261,7 @@ def deterministic(threads: int) -> Iterator[None]:
     previous = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(),
                 torch.is_deterministic_algorithms_warn_only_enabled(), torch.backends.mkldnn.enabled)
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    _set_deterministic_algorithms(True, warn_only=True)
     torch.set_num_threads(threads)
     torch.backends.mkldnn.enabled = False  # (torch.backends.mkldnn.flags() warns about TF32 on Intel GPUs)
     try:
@@ -258,7 +269,7 @@ def deterministic(threads: int) -> Iterator[None]:
     finally:
         torch.backends.mkldnn.enabled = previous[3]
         torch.set_num_threads(previous[0])
-        torch.use_deterministic_algorithms(previous[1], warn_only=previous[2])
+        _set_deterministic_algorithms(previous[1], warn_only=previous[2])
 
 
 @dataclass(frozen=True)
