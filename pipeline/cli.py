@@ -1,33 +1,60 @@
-"""``h2c-stage``: the pipeline's stages as one command (each is also ``python -m pipeline.stages.<name>``)."""
+"""``h2c-stage``: the pipeline's stages as one command (each is also ``python -m pipeline.stages.<name>``).
+
+A stage's module is imported when its command runs (or ``--help`` lists them), not at start-up: the stages
+import torch, matplotlib and lanelet2, seconds that ``h2c-stage sweep`` would otherwise pay, and so would each
+of its local Dask workers, which import the driver's ``__main__`` when they start.
+"""
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
+import click
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 
 from pipeline.errors import clean_errors
 from pipeline.profiles import apply_profile
 from pipeline.runenv import pin_process
-from pipeline.stages import aggregate, preprocess, reference, simulate, train
-from pipeline.sweep import cli as sweep_cli
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Stages of the H2C reproduction pipeline.")
+#: Commands defined by a module's ``main``: name -> (module, help).
+LAZY_COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("pipeline.stages.simulate", "Write INTERACTION-format tracks on the real maps."),
+    "preprocess": ("pipeline.stages.preprocess", "Turn tracks and maps into Parquet samples."),
+    "train": ("pipeline.stages.train", "Run one (method, seed, buffer size) over the task stream."),
+    "reference": ("pipeline.stages.reference", "Evaluate the non-learning reference predictors on every task's test set."),
+    "aggregate": ("pipeline.stages.aggregate", "Aggregate the runs into reports/ (tables, plots, figures)."),
+    "sweep": ("pipeline.sweep.cli", "Every stale training stage at once on Dask workers (local, or --address of a "
+                                    "cluster), each recorded in dvc.lock."),
+}
+
+
+class _LazyGroup(TyperGroup):
+    """The group's own commands, and :data:`LAZY_COMMANDS`, built from their module on first use."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [*LAZY_COMMANDS, *super().list_commands(ctx)]
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in LAZY_COMMANDS:
+            return super().get_command(ctx, cmd_name)
+        module, help_text = LAZY_COMMANDS[cmd_name]
+        single = typer.Typer(add_completion=False)
+        single.command(cmd_name, help=help_text)(importlib.import_module(module).main)
+        command = typer.main.get_command(single)
+        command.name = cmd_name
+        return command
+
+
+app = typer.Typer(cls=_LazyGroup, add_completion=False, no_args_is_help=True,
+                  help="Stages of the H2C reproduction pipeline.")
 
 
 @app.callback()
 def _pinned() -> None:
     """Every command runs in the stages' pinned environment (pipeline.runenv), as under dvc repro."""
     pin_process()
-
-
-app.command("simulate", help="Write INTERACTION-format tracks on the real maps.")(simulate.main)
-app.command("preprocess", help="Turn tracks and maps into Parquet samples.")(preprocess.main)
-app.command("train", help="Run one (method, seed, buffer size) over the task stream.")(train.main)
-app.command("reference", help="Evaluate the non-learning reference predictors on every task's test set.")(reference.main)
-app.command("aggregate", help="Aggregate the runs into reports/ (tables, plots, figures).")(aggregate.main)
-app.command("sweep", help="Every stale training stage at once on Dask workers (local, or --address of a cluster), "
-                          "each recorded in dvc.lock.")(sweep_cli.main)
 
 
 @app.command("profile", help="Switch params.yaml to a named profile of profiles/ (default, paper).")
