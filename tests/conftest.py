@@ -14,6 +14,10 @@ import pytest
 from filelock import FileLock
 from tiny_pipeline import make_tiny_repo
 
+#: No DVC analytics from the tests' own repositories (those the tests `dvc init`): each dvc command there would
+#: start a `dvc daemon analytics` process (a second DVC start-up) that tries the network.
+os.environ["DVC_NO_ANALYTICS"] = "1"
+
 
 def run_in(repo: Path, cmd: list[str]) -> subprocess.CompletedProcess[str]:
     """``cmd`` in ``repo`` with this interpreter's scripts first on PATH; a failure shows its output."""
