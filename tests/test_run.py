@@ -381,7 +381,7 @@ def test_deterministic_trains_without_onednn_and_restores_the_settings() -> None
 
 def test_deterministic_sets_torchs_flag_without_loading_the_compiler() -> None:
     """The block turns on torch's deterministic algorithms (warn-only) as ``torch.use_deterministic_algorithms``
-    does, and restores them, without importing Inductor or TorchDynamo (seconds of every training process)."""
+    does, and restores them, without importing Inductor or TorchDynamo (3.5 s of aggregate's start-up)."""
     code = (
         "import sys, torch\n"
         "from pipeline.train.run import deterministic\n"
