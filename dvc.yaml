@@ -12,8 +12,10 @@ stages:
         - pipeline/sim/traffic.py
         - pipeline/sim/simulate.py
         - pipeline/sim/routes.py
+        - pipeline/sim/geometry.py
         - pipeline/data/maps.py
         - pipeline/data/interaction.py
+        - pipeline/io.py
         - pipeline/stages/simulate.py
         - pipeline/tasks.py
         - pipeline/runenv.py
@@ -25,6 +27,7 @@ stages:
       outs:
         - ${simulate.out_dir}/train/${key}_train.csv
         - ${simulate.out_dir}/val/${key}_val.csv
+        - ${simulate.out_dir}/routes/${key}.json
 
   tracks:
     # Fig. 5, the scenarios: one figure per scenario, the training tracks over the map, coloured by speed (reports/tracks/).
@@ -34,6 +37,7 @@ stages:
       deps:
         - pipeline/report/tracks.py
         - pipeline/sim/quality.py
+        - pipeline/sim/geometry.py
         - pipeline/sim/routes.py
         - pipeline/stages/tracks.py
         - pipeline/tasks.py

@@ -31,7 +31,7 @@ simulate:
   arrival_rate: {MA: 0.05, FT: 0.06, LN: 0.08, ZS2: 0.12, OF: 0.10, EP0: 0.06, GL: 0.05, ZS0: 0.12}
   warmup_s: 40.0            # simulated time before the first case (s)
   max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
-  merge_zone: 30.0          # converging vehicles interact within this distance of a shared lanelet (m)
+  merge_zone: 50.0          # converging vehicles interact within this distance of a shared lanelet (m)
   accept_gap: 3.0           # yielding vehicles wait while a priority vehicle is this close in time (s)
   stop_dwell: 1.0           # standstill at an all-way-stop line (s)
   profiles:

@@ -94,6 +94,7 @@ def default_train(request: pytest.FixtureRequest) -> tuple[str, pl.DataFrame]:
     return sc, simulate_scenario(lmap, sc, n, 1, seed=section["seed"], cfg=cfg)["train"]
 
 
+@pytest.mark.slow
 def test_default_data_has_no_footprint_overlap_and_smooth_yaw(default_train) -> None:
     """On every scenario of the default profile: at most 0.1 % of frames hold two overlapping car
     footprints (oriented boxes at 90 %), and the yaw rate has no vertex spikes (p99 of its change
@@ -104,6 +105,7 @@ def test_default_data_has_no_footprint_overlap_and_smooth_yaw(default_train) -> 
     assert stats["yaw_change_p99"] < 8.0, stats
 
 
+@pytest.mark.slow
 def test_default_data_does_not_gridlock(default_train) -> None:
     """Standing cars (< 0.3 m/s) stay a minority in every quarter of the run and do not pile up over
     it: a deadlock or demand above a junction's capacity shows as a share that grows to 1."""
@@ -113,6 +115,7 @@ def test_default_data_does_not_gridlock(default_train) -> None:
     assert quarters[3] <= quarters[0] + 0.25, quarters
 
 
+@pytest.mark.slow
 def test_default_data_drives_every_route_lanelet(default_train) -> None:
     """Every lanelet on an entry-exit path of the routing graph (at least 2 m long: shorter ones are
     connector stubs a car crosses between two frames) carries at least one training track."""
@@ -121,6 +124,7 @@ def test_default_data_drives_every_route_lanelet(default_train) -> None:
     assert cov["share"] == 1.0, cov["empty"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["DR_USA_Intersection_GL", "DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"])
 def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> None:
     """No car stands inside one of its route's conflict clusters for more than 3 s unless it is

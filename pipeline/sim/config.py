@@ -28,6 +28,18 @@ BOX_LEADER_SPEED = 5.0  #: a leader slower than this (m/s) beyond a conflict clu
 SPAWN_REACH = 6.5  #: a newcomer waits while a car of another route is this close (m) to its start point
 SHARED_TOL = 3.0  #: samples of two routes this close (m) to the same place of a shared run are not in conflict
 COMMIT_DECEL = 5.0  #: a vehicle that would need more than this to stop before a zone goes on (m/s^2)
+LATERAL_CLEARANCE = 0.2  #: a driver's own lateral line keeps the car's side this far (m) inside the lanelet bounds
+ROOM_SOFTNESS = 0.3  #: where a lateral line's room runs out, it is rounded off over about this much (m)
+MERGE_RELAX = 0.3  #: a virtual leader's gap is lengthened by this share of its distance to the shared run ...
+MERGE_RELAX_FREE = 15.0  #: ... beyond this distance (m): closer, the lines converge and the plain gap counts
+#: before a shared run that begins on a roundabout ring, two routes' crossings this close (m) are not conflict zones:
+#: entries into the circulating stream are followed (virtual leaders), not negotiated
+RING_ENTRY_ZONE = 30.0
+WATCH_RANGE = 15.0  #: cars this close (m, per axis) are checked for a coming touch of footprints
+WATCH_HORIZON = (0.0, 0.5, 1.0, 1.5)  #: at these times ahead (s), at constant velocities
+WATCH_MARGIN = (0.2, 0.0)  #: footprints grown by this much (m: half length, half width) for the check
+WATCH_MIN_SPEED = 0.5  #: a car slower than this (m/s) at a wait point is not watched for (the grant holds it there)
+COOLNESS = 0.99  #: weight of the constant-acceleration heuristic in the enhanced IDM (Kesting et al., 2010)
 
 
 @dataclass(frozen=True)
@@ -37,7 +49,7 @@ class SimConfig:
     arrival_rate: float = 0.06  #: Poisson arrivals per entry lanelet (1/s); params.yaml sets it per task
     warmup_s: float = 40.0  #: simulated time before the first case (s)
     lookahead: float = 60.0  #: leader search distance along the route (m)
-    merge_zone: float = 30.0  #: distance before a shared lanelet within which converging vehicles interact (m)
+    merge_zone: float = 50.0  #: distance before a shared lanelet within which converging vehicles interact (m)
     accept_gap: float = 3.0  #: a yielding vehicle waits while a priority vehicle is this close in time (s)
     max_lateral_accel: float = 2.5  #: curvature speed cap (m/s^2)
     comfortable_decel: float = 2.0  #: IDM b and the braking envelope before curves (m/s^2)

@@ -19,6 +19,7 @@ import polars as pl
 from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 
+from pipeline.sim.geometry import boxes_overlap
 from pipeline.sim.routes import DIRECTION_SPLIT, vehicle_rules
 
 FRAME_DT = 0.1  #: INTERACTION frame interval (s)
@@ -37,27 +38,6 @@ def _frame_groups(df: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray, np.ndarra
     ii = np.repeat(np.arange(len(key)), after)
     jj = ii + 1 + (np.arange(len(ii)) - np.repeat(np.cumsum(after) - after, after))
     return d, ii, jj
-
-
-def boxes_overlap(
-    c1: np.ndarray, psi1: np.ndarray, half1: np.ndarray, c2: np.ndarray, psi2: np.ndarray, half2: np.ndarray
-) -> np.ndarray:
-    """Separating-axis test of oriented boxes, vectorised over pairs.
-
-    ``c*`` [N, 2] centres (m), ``psi*`` [N] headings (rad), ``half*`` [N, 2] half length and half
-    width (m). Returns [N] bool: the boxes' interiors intersect.
-    """
-    axes1 = np.stack([np.stack([np.cos(psi1), np.sin(psi1)], -1), np.stack([-np.sin(psi1), np.cos(psi1)], -1)], 1)
-    axes2 = np.stack([np.stack([np.cos(psi2), np.sin(psi2)], -1), np.stack([-np.sin(psi2), np.cos(psi2)], -1)], 1)
-    d = c2 - c1
-    separated = np.zeros(len(d), dtype=bool)
-    for axes in (axes1, axes2):
-        for k in range(2):
-            ax = axes[:, k]
-            r1 = half1[:, 0] * np.abs((axes1[:, 0] * ax).sum(-1)) + half1[:, 1] * np.abs((axes1[:, 1] * ax).sum(-1))
-            r2 = half2[:, 0] * np.abs((axes2[:, 0] * ax).sum(-1)) + half2[:, 1] * np.abs((axes2[:, 1] * ax).sum(-1))
-            separated |= np.abs((d * ax).sum(-1)) >= r1 + r2
-    return ~separated
 
 
 def overlapping_frames(df: pl.DataFrame, shrink: float = 0.9) -> pl.DataFrame:

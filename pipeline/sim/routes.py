@@ -78,6 +78,10 @@ class Route:
     #: [P] float64, lateral offset (m, + left of the driving line) of the curve-cutting line that a
     #: driver who uses the whole width of the lanelets takes; see :func:`cut_offset`
     cut: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: [P] float64 each, distance (m) from the driving line to the nearest left / right bound of the path's
+    #: lanelets, smoothed (:func:`lateral_room`): the room a driver's own lateral line has on either side
+    room_left: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    room_right: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def length(self) -> float:
@@ -259,11 +263,53 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     room_to_bound, _ = cKDTree(bounds).query(line)
     room = np.clip(np.minimum(room_to_bound - VEHICLE_HALF_WIDTH - CUT_CLEARANCE, CUT_MAX), 0.0, None)
     # The room shrinks smoothly (a minimum filter, then averaging) so the clipped offset stays smooth.
-    half = int(round(4.0 / DS))
+    room = _shrink_smoothly(room)
+    return _moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
+
+
+def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0) -> np.ndarray:
+    """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter, then averaging, over +-``half_width`` m, so
+    that an offset bounded by it changes smoothly and never exceeds the raw room nearby."""
+    half = int(round(half_width / DS))
     padded = np.pad(room, half, mode="edge")
-    room = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
-    room = _moving_average(room, half)
-    return _moving_average(np.clip(offset, -room, room), half)
+    return _moving_average(np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1), half)
+
+
+def _lateral_room_smooth(room: np.ndarray) -> np.ndarray:
+    """``room`` (per ``DS`` sample) shrunk with a minimum filter over +-18 m, then averaged three times over +-6 m
+    (close to a Gaussian; never above the raw room), so that the room's slope and curvature (a driver's lateral
+    speed and yaw) are continuous even where the nearest bound jumps from one line to another."""
+    half = int(round(18.0 / DS))
+    padded = np.pad(room, half, mode="edge")
+    low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
+    for _ in range(3):
+        low = _moving_average(low, half // 3)
+    return low
+
+
+def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet],
+                 graph: lanelet2.routing.RoutingGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) from each sample of ``line`` (every ``DS`` m, headings in rad) to the nearest point on its left
+    and on its right of the bounds of the path's lanelets and of the lanelets that merge into or diverge from the
+    path (their traffic drives alongside), shrunk smoothly (:func:`_shrink_smoothly`). On a lane change the line
+    crosses a bound, so the room there falls to about zero and drivers return to the line."""
+    if len(line) < 5:
+        return np.zeros(len(line)), np.zeros(len(line))
+    ids = {ll.id for ll in path}
+    beside = {p.id: p for nxt in path[1:] for p in graph.previous(nxt) if p.id not in ids}
+    beside |= {f.id: f for ll in path[:-1] for f in graph.following(ll) if f.id not in ids}
+    normal = np.column_stack([-np.sin(heading), np.cos(heading)])
+    out = []
+    for side, sign in (("leftBound", 1.0), ("rightBound", -1.0)):
+        own = np.concatenate([_resample(_polyline(getattr(ll, side)), DS)[0] for ll in path])
+        dist, _ = cKDTree(own).query(line)
+        if beside:
+            pts = np.concatenate([_resample(_polyline(b), DS)[0] for ll in beside.values() for b in (ll.leftBound, ll.rightBound)])
+            d, j = cKDTree(pts).query(line)
+            on_side = sign * ((pts[j] - line) * normal).sum(axis=1) > 0.0
+            dist = np.where(on_side, np.minimum(dist, d), dist)
+        out.append(_lateral_room_smooth(dist))
+    return out[0], out[1]
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -361,6 +407,7 @@ def build_route(
     limit[~np.isfinite(limit)] = np.nanmin(limit[np.isfinite(limit)])
     lines = [ln for ll in path for ln in stop_lines.get(ll.id, [])]
     stops = np.unique(np.round(np.array(_stop_positions(line, lines), dtype=np.float64), 2))
+    room_left, room_right = lateral_room(line, heading, path, graph)
     return Route(
         entry=path[0].id,
         exit=path[-1].id,
@@ -372,6 +419,8 @@ def build_route(
         lanelet_ranges=ranges,
         stop_s=stops,
         cut=cut_offset(line, heading, path),
+        room_left=room_left,
+        room_right=room_right,
     )
 
 

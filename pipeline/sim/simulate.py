@@ -13,22 +13,28 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   ZS map, ZS0 keeps the westbound routes (northern carriageway) and ZS2 the eastbound ones.
 * **Arrivals**: a Poisson process per entry lanelet (``arrival_rate`` vehicles/s, one number or one
   per task in params.yaml: the busy junctions get less demand than they could not clear); an arrival
-  picks a route from that entry uniformly and waits until the entry is clear: gap to the
-  nearest vehicle ahead on the route at least ``s0 + v T``, and the newcomer must not appear
-  closer than ``s0 + v T`` ahead of any vehicle (as a virtual leader, see below). At most one
-  arrival per world enters per step (others stay due); a blocked one retries after 0.5 s.
+  takes the next route of its entry's shuffled deck (every route of an entry in turn, reshuffled once
+  dealt out, per world, so every entry-exit pair is driven as often as the others) and waits until the
+  entry is clear: gap to the nearest vehicle ahead on the route at least ``s0 + v T``, and the newcomer
+  must not appear closer than ``s0 + v T`` ahead of any vehicle (as a virtual leader, see below). Closer
+  than the IDM's desired gap to its leader (its closing term included) it enters no faster than the
+  leader and slow enough to stop comfortably. At most one arrival per world enters per step (others
+  stay due); a blocked one retries after 0.5 s.
 * **Vehicles**: length ~ U(``length``), width ~ U(``width``), desired speed = speed limit x a
   normal factor (clipped to at most 1), IDM parameters per vehicle.
-* **Longitudinal motion**: Intelligent Driver Model, braking bounded by ``max_decel``
-  (6 m/s^2). The leader is the nearest vehicle ahead whose route shares lanelets with the
+* **Longitudinal motion**: the enhanced Intelligent Driver Model (Kesting, Treiber and Helbing, 2010:
+  the IDM, blended with the constant-acceleration heuristic where the IDM brakes harder than the
+  situation needs, e.g. a leader that appears at a short gap without closing in), braking bounded by
+  ``max_decel`` (6 m/s^2); closer than s0 / 2 to a vehicle leader the plain IDM brakes. The leader is the nearest vehicle ahead whose route shares lanelets with the
   follower's route within ``lookahead`` m, the distance measured along the follower's route.
   Routes that share no lanelet but whose driving lines converge to within 2 m at under 45
   degrees (overlapping intersection lanelets), and the first metres after a diverge while the
   lines are still within 2 m, count as shared too. Vehicles on other routes that converge on a
   shared lanelet (merges, roundabout entries) are projected onto the follower's route by their
   distance to the shared lanelet while both are within ``merge_zone`` m of it (virtual
-  leaders), so arrivals at a merge are ordered by who is nearer to it and the later one brakes
-  early and within ``max_decel``. Right of way (``right_of_way`` elements): a yielding vehicle
+  leaders), so arrivals at a merge are ordered by who is nearer to it; a virtual leader's gap is
+  lengthened by ``MERGE_RELAX`` (0.3) of its distance to the shared lanelet beyond
+  ``MERGE_RELAX_FREE`` (15 m), so the later one drops back gently over the whole approach. Right of way (``right_of_way`` elements): a yielding vehicle
   waits before the shared lanelet while a priority vehicle would reach it within
   ``accept_gap`` s (gap acceptance), unless it can no longer stop; a priority vehicle counts a
   yielding one as a virtual leader only while that one moves (>= 1 m/s) or is at the shared
@@ -37,7 +43,10 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   the shared lanelet (the zone's grant orders the two). Two vehicles projected just ahead of each
   other (side by side at a merge) are mutual leaders; only the one further behind follows. A hard
   limit (a safety net that rarely acts) keeps every vehicle at least 0.3 m behind a leader on the
-  shared lanelets or at the merge point.
+  shared lanelets or at the merge point. **Footprint watch** (what a driver sees, for the places the
+  tables miss): a car whose footprint (grown by ``WATCH_MARGIN``) would touch another's within 1.5 s at
+  constant velocities brakes for it as for a leader when it is the one behind (the other lies further
+  ahead along its heading than it lies along the other's; ties: the younger car).
 * **Speed caps**: the speed limit of the lanelet (``speed_limit`` regulatory elements) and the
   curvature (lateral acceleration at most ``max_lateral_accel`` using the peak curvature over
   about 1 m, :func:`pipeline.sim.routes.peak_curvature`), as a braking-feasible envelope so vehicles
@@ -50,8 +59,9 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   curve-cutting offsets) on lanelets that the routing graph reports as conflicting
   (``RoutingGraph.conflicting``), except at the same place of a lanelet run both drive (within
   ``SHARED_TOL``; a crossing with a later part of the other route stays a zone) and on the
-  approach to a roundabout ring (which the merge logic above handles), the routes have a
-  conflict zone; a route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. Entry
+  approach to a roundabout ring (``RING_ENTRY_ZONE``, 30 m; the merge logic above handles it), the
+  routes have a conflict zone (where a route passes one place twice, as round a ring, its other passes
+  are searched too); a route's zones closer than ``CONFLICT_CLUSTER_GAP`` form one cluster. Entry
   into a cluster is a grant, recomputed every step (:func:`pipeline.sim.traffic.conflict_grant`): a vehicle
   inside a cluster, or unable to stop before it braking at ``COMMIT_DECEL``, holds every zone of
   the cluster it has not cleared; a claimant (within ``APPROACH_DIST`` of the cluster) is granted
@@ -67,10 +77,15 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   first cluster, never next to a car of another route passing their entry, and never inside a
   cluster that a conflicting car holds or approaches. IDM braking is capped at ``max_decel``
   (6 m/s^2).
-* **Lateral motion**: a per-vehicle share (uniform 0..1) of the route's curve-cutting offset
+* **Lateral motion**: each driver keeps its own line: a share u ~ U(-1, 1) of the lateral room to the
+  right (u < 0) or left of the driving line (:func:`pipeline.sim.routes.lateral_room`: the distance to
+  the bounds of the route's lanelets and of the lanelets merging into or diverging from it, shrunk
+  smoothly; less the car's half width, ``LATERAL_CLEARANCE`` and the sways), blended by 1 - |u| with a
+  per-vehicle share (uniform 0..1) of the route's curve-cutting offset
   (:func:`pipeline.sim.routes.cut_offset`: a long-wavelength smoothing spline, clipped to the room
   the lanelets' width leaves, up to ``CUT_MAX`` m on wide lanelets such as roundabout rings), plus
   a small smooth offset (two sinusoids in arc length, amplitude ``lateral_amplitude`` m each);
+  conflict zones reach as far as those lines;
   heading ``psi_rad`` is the direction of motion of the offset path, ``vx, vy`` its velocity
   (consistent with finite differences of x, y).
 * **Worlds**: a split simulates ``K`` independent replicas of the scenario in one set of arrays
@@ -85,7 +100,8 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   (window, world) order. Train: cases are cut until the number of training samples (cars with a
   complete 40-frame track, at most 8 per case) reaches the requested count. Val: the requested
   number of cases, each with at least one complete car. Windows without a complete car are
-  skipped. Train and val are independent runs.
+  skipped. Train and val are independent runs. The route counter (:func:`simulate_scenario`'s
+  ``routes``, the stage's ``routes/<SCENARIO>.json``) gives the tracks written per entry-exit route.
 
 Limits: routes are the shortest path of each entry-exit pair only (no alternative lane-level
 routes, no discretionary or MOBIL lane changes), so turn pockets that no shortest path uses stay
@@ -147,6 +163,7 @@ def simulate_split(
     n_cases: int | None = None,
     progress: Callable[[int], None] | None = None,
     tables: RouteTables | None = None,
+    route_tracks: np.ndarray | None = None,
 ) -> pl.DataFrame:
     """Cut cases from ``K`` parallel continuous runs until ``n_samples`` training samples or ``n_cases`` cases.
 
@@ -155,6 +172,7 @@ def simulate_split(
     taken in time order and, within one window, in world order; case ids 1, 2, ... follow that
     order. ``progress`` is called with the increment of the goal (samples or cases) per window.
     ``tables`` (:func:`route_tables` of ``network`` and ``cfg``) saves building them again.
+    ``route_tracks`` ([len(network.routes)] int64), if given, is increased by the number of tracks written per route.
     Returns the INTERACTION columns (see :func:`to_frame`).
     """
     if (n_samples is None) == (n_cases is None):
@@ -191,6 +209,9 @@ def simulate_split(
         rows = {k: v[keep] for k, v in rows.items()}
         rows["case"] = case_of_world[rows["world"]]
         cases.append(rows)
+        if route_tracks is not None:
+            first = np.unique(rows["case"] * (1 << 32) + rows["track"], return_index=True)[1]
+            np.add.at(route_tracks, rows["route"][first], 1)
         inc = int(np.minimum(gain[take], goal - before[take]).sum())
         n_case += int(take.sum())
         reached += inc
@@ -229,16 +250,25 @@ def simulate_scenario(
     seed: int,
     cfg: SimConfig | None = None,
     progress: Callable[[str, int], None] | None = None,
+    routes: list[dict[str, int]] | None = None,
 ) -> dict[str, pl.DataFrame]:
     """Train and val track tables of one scenario: ``{"train": df, "val": df}``.
 
-    ``progress(split, increment)`` reports samples (train) or cases (val) as they are cut.
+    ``progress(split, increment)`` reports samples (train) or cases (val) as they are cut. ``routes``, if given,
+    receives the route counter: one record per entry-exit route of the network, ``{"entry": lanelet id, "exit":
+    lanelet id, "train_tracks": n, "val_tracks": n}`` (tracks written on that route per split).
     """
     cfg = cfg or SimConfig()
     network = build_network(lmap, scenario)
     tables = route_tables(network, cfg)
     out = {}
+    counts = {}
     for split, kw in (("train", {"n_samples": n_train_samples}), ("val", {"n_cases": n_val_cases})):
         cb = (lambda k, sp=split: progress(sp, k)) if progress is not None else None
-        out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, tables=tables, **kw)
+        counts[split] = np.zeros(len(network.routes), dtype=np.int64)
+        out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, tables=tables,
+                                    route_tracks=counts[split], **kw)
+    if routes is not None:
+        routes.extend({"entry": r.entry, "exit": r.exit, "train_tracks": int(counts["train"][i]),
+                       "val_tracks": int(counts["val"][i])} for i, r in enumerate(network.routes))
     return out

@@ -6,8 +6,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.sim.routes import CUT_MAX, DS, RoadNetwork, Route, speed_cap
-from pipeline.sim.config import CONFLICT_CLUSTER_GAP, CONFLICT_DIST, CONVERGE_DIST, SHARED_TOL, SPAWN_REACH, SimConfig
+from pipeline.sim.routes import DS, RoadNetwork, Route, speed_cap
+from pipeline.sim.config import (
+    CONFLICT_CLUSTER_GAP, CONFLICT_DIST, CONVERGE_DIST, LATERAL_CLEARANCE, RING_ENTRY_ZONE, SHARED_TOL, SPAWN_REACH,
+    SimConfig,
+)
 
 
 def route_tables(network: RoadNetwork, cfg: SimConfig) -> RouteTables:
@@ -38,7 +41,17 @@ class RouteTables:
         #: curvature of the driving line as sampled (1/m, unsmoothed): the offset path's velocity
         self.line_curv = np.concatenate([np.gradient(r.heading) / DS if len(r.heading) > 1 else np.zeros(len(r.heading)) for r in routes])
         self.cut = np.concatenate([r.cut for r in routes])
-        self.cut_slope = np.concatenate([np.gradient(r.cut) / DS if len(r.cut) > 1 else np.zeros(len(r.cut)) for r in routes])
+        self.cut_slope = np.concatenate([_slope(r.cut) for r in routes])
+        #: room (m) from the driving line to the left / right lanelet bounds, and its slope along the route
+        self.room_left = np.concatenate([r.room_left for r in routes])
+        self.room_right = np.concatenate([r.room_right for r in routes])
+        self.room_left_slope = np.concatenate([_slope(r.room_left) for r in routes])
+        self.room_right_slope = np.concatenate([_slope(r.room_right) for r in routes])
+        # Per route: the largest lateral offset (m) a car's centre may take from the driving line, per sample.
+        reach = [np.maximum(np.abs(r.cut), np.maximum(r.room_left, r.room_right) - 0.5 * cfg.width[0] - LATERAL_CLEARANCE)
+                 for r in routes]
+        if __import__("os").environ.get("LAT") == "0":
+            reach = [np.abs(r.cut) for r in routes]
         self.env = np.concatenate([speed_cap(r, cfg.max_lateral_accel, cfg.comfortable_decel) for r in routes])
         self.limit = np.concatenate([r.speed_limit for r in routes])
         nstop = max([len(r.stop_s) for r in routes] + [1])
@@ -48,7 +61,7 @@ class RouteTables:
         pair = _pair_tables(routes, yields)
         self.spawn_lo, self.spawn_hi = _spawn_tables(routes)
         zone, self.cluster_start, self.cluster_end, self.cluster_ring = _conflict_tables(
-            routes, pair, yields, conflicts, ring, cfg.merge_zone
+            routes, pair, yields, conflicts, ring, RING_ENTRY_ZONE, reach
         )
         # Per zone z: [R, R] arrays (see _conflict_tables), and the route pairs with any zone.
         self.zone = [{name: np.ascontiguousarray(arr[:, :, z]) for name, arr in zone.items()} for z in range(zone["a0"].shape[2])]
@@ -148,12 +161,13 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
             jb = np.where(close, jb, 0)
             dpsi = np.abs(np.angle(np.exp(1j * (ra_.heading - rb_.heading[jb]))))
             close &= dpsi < np.pi / 4
-            if not close.any():
-                continue
-            i0 = int(np.argmax(close))
-            i1 = i0 + int(np.argmin(close[i0:])) if not close[i0:].all() else len(close)
-            sa0, sb0, sb1 = i0 * DS, jb[i0] * DS, jb[i1 - 1] * DS
-            runs[ia, ib] = [[sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0]]
+            # Every converged stretch (the first, and any later one at least CONVERGE_MIN_RUN m long: two lines
+            # that touch, part and run side by side again).
+            for n, (i0, i1) in enumerate(_intervals(close)):
+                if n and (i1 - i0) * DS < CONVERGE_MIN_RUN:
+                    continue
+                sa0, sb0, sb1 = i0 * DS, jb[i0] * DS, jb[i1 - 1] * DS
+                runs[ia, ib].append([sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0])
     k = max([len(v) for v in runs.values()] + [1])
     nr = len(routes)
     tab = {
@@ -169,6 +183,11 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
     return tab
 
 
+def _slope(a: np.ndarray) -> np.ndarray:
+    """d a / d s of a per-sample route array (per m)."""
+    return np.gradient(a) / DS if len(a) > 1 else np.zeros(len(a))
+
+
 def _spawn_tables(routes: list[Route]) -> tuple[np.ndarray, np.ndarray]:
     """[R, R] arc-length ranges (m) on route b (column) whose driving line passes within
     :data:`SPAWN_REACH` of route a's (row) start point (+inf, -inf where none; none for a = b,
@@ -181,6 +200,12 @@ def _spawn_tables(routes: list[Route]) -> tuple[np.ndarray, np.ndarray]:
             if near and ia != ib:
                 lo[ia, ib], hi[ia, ib] = min(near) * DS, max(near) * DS
     return lo, hi
+
+
+#: a later stretch of converged lines shorter than this (m) is not a run of its own
+CONVERGE_MIN_RUN = 2.0
+#: samples of another route this far apart in arc length (m) from its nearest sample lie on another pass of it
+OTHER_PASS = 20.0
 
 
 def _intervals(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -204,14 +229,16 @@ def _conflict_tables(
     yields: frozenset[tuple[int, int]],
     conflicts: frozenset[tuple[int, int]],
     ring: frozenset[int],
-    merge_zone: float,
+    entry_zone: float,
+    reach: list[np.ndarray],
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Conflict zones of every route pair, as [R, R, Z] arrays (padded with a0 = +inf).
 
     A zone of follower route a and other route b is a stretch where the two driving lines come
-    within :data:`CONFLICT_DIST` (plus both lines' curve-cutting offsets there) of each other on lanelets that the routing graph reports as
+    within :data:`CONFLICT_DIST` (plus the largest lateral offsets, ``reach`` m per sample, that cars on either line take
+    there) of each other on lanelets that the routing graph reports as
     conflicting (``conflicts``: crossing or merging inside an intersection or roundabout), where both are
-    not inside the same shared run, nor ``merge_zone`` m before one that begins on a roundabout ring
+    not inside the same shared run, nor ``entry_zone`` m before one that begins on a roundabout ring
     (entries into the circulating stream are followed, not negotiated; other merges are negotiated). ``a0 .. a1`` and ``b0 .. b1`` are the zone on a and on b (m); ``ea`` / ``eb``
     the entry of the zone's cluster on a / b (zones closer than :data:`CONFLICT_CLUSTER_GAP` are
     entered as one, so a vehicle never stops between them); ``prio`` is -1 where the map makes a
@@ -230,13 +257,13 @@ def _conflict_tables(
         """Element-wise: lanelets ``la[k]`` and ``lb[k]`` conflict in the routing graph."""
         return np.isin(la * (1 << 32) + lb, conflict_keys)
 
-    def excluded(ia: int, ib: int, jb: np.ndarray) -> np.ndarray:
-        """Samples of route ia on a lanelet that route ib also drives, or (with their nearest sample
-        ``jb`` on route ib) both within ``merge_zone`` m before a shared run that begins on a
-        roundabout ring (an entry into the circulating stream: followed, not negotiated)."""
-        sa = np.arange(len(routes[ia].xy)) * DS
+    def excluded(ia: int, ib: int, ia_idx: np.ndarray, jb: np.ndarray) -> np.ndarray:
+        """Sample pairs (``ia_idx`` on route ia, ``jb`` on route ib) on the same lanelet, at the same place of a
+        shared run, or both within ``entry_zone`` m before a shared run that begins on a roundabout ring (an
+        entry into the circulating stream: followed, not negotiated)."""
+        sa = ia_idx * DS
         sb = jb * DS
-        out = sample_ll[ia] == sample_ll[ib][jb]
+        out = sample_ll[ia][ia_idx] == sample_ll[ib][jb]
         for k in range(pair["b0"].shape[2]):
             b0 = pair["b0"][ia, ib, k]
             if np.isfinite(b0):
@@ -246,30 +273,64 @@ def _conflict_tables(
                 a0 = b0 + off
                 first = int(sample_ll[ib][min(int(round(b0 / DS)), len(sample_ll[ib]) - 1)])
                 if first in ring:
-                    out |= (sa >= a0 - merge_zone) & (sa <= a0) & (sb >= b0 - merge_zone) & (sb <= b0)
+                    out |= (sa >= a0 - entry_zone) & (sa <= a0) & (sb >= b0 - entry_zone) & (sb <= b0)
         return out
+
+    def close(ia: int, ib: int, bound: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per sample of route ia: whether the nearest sample of route ib is in conflict with it (closer than
+        CONFLICT_DIST plus both reaches, on conflicting lanelets, not excluded), that sample (index on ib) and its
+        distance (m). Where the nearest is not, the nearest of route ib's samples within ``bound`` m that lie on
+        another pass of route ib (more than :data:`OTHER_PASS` m of arc length from the nearest) is tried: a route
+        round a ring drives beside its own entry's neighbour late and crosses it early."""
+        xa, xb = routes[ia].xy, routes[ib].xy
+        d, jb = trees[ib].query(xa, distance_upper_bound=bound)
+        jb = np.minimum(jb, len(xb) - 1)
+        idx = np.arange(len(xa))
+
+        def conflict(i: np.ndarray, j: np.ndarray, dist: np.ndarray) -> np.ndarray:
+            ok = dist < CONFLICT_DIST + reach[ia][i] + reach[ib][j]
+            return ok & ~excluded(ia, ib, i, j) & conflicting(sample_ll[ia][i], sample_ll[ib][j])
+
+        ok = conflict(idx, jb, d)
+        rest = np.flatnonzero(~ok & np.isfinite(d)) if returns[ib] else np.zeros(0, dtype=np.int64)
+        if len(rest):
+            pairs = cKDTree(xa[rest]).sparse_distance_matrix(trees[ib], bound, output_type="ndarray")
+            order = np.lexsort((pairs["j"], pairs["i"]))
+            ii, jj, dist = rest[pairs["i"][order]], pairs["j"][order].astype(np.int64), pairs["v"][order]
+            other = np.abs(jj - jb[ii]) * DS > OTHER_PASS
+            ii, jj, dist = ii[other], jj[other], dist[other]
+            best = np.full(len(xa), np.inf)
+            np.minimum.at(best, ii, dist)
+            first = np.flatnonzero(dist == best[ii])
+            first = first[np.concatenate([[True], ii[first][1:] != ii[first][:-1]])] if len(first) else first
+            i2, j2, d2 = ii[first], jj[first], dist[first]
+            hit = conflict(i2, j2, d2)
+            i2, j2, d2 = i2[hit], j2[hit], d2[hit]
+            ok[i2], jb[i2], d[i2] = True, j2, d2
+        return ok, jb, d
 
     # Only pairs with a conflicting lanelet pair can have a zone.
     conflict_of: dict[int, set[int]] = {}
     for x, y in conflicts:
         conflict_of.setdefault(x, set()).add(y)
     reach_set = [set().union(*(conflict_of.get(lid, set()) for lid in lanelets[ia])) for ia in range(nr)]
+    # Routes that pass one place twice (samples closer than twice the largest conflict reach in space, more than
+    # OTHER_PASS m apart along the route): only there can the nearest sample hide a crossing.
+    span = 2.0 * (CONFLICT_DIST + 2.0 * max(float(r.max()) for r in reach))
+    returns = []
+    for r, tree in zip(routes, trees):
+        pairs = tree.query_pairs(span, output_type="ndarray")
+        returns.append(bool(len(pairs)) and bool((np.abs(pairs[:, 0] - pairs[:, 1]) * DS > OTHER_PASS + span).any()))
     zones: dict[tuple[int, int], list[list[float]]] = {}
     for ia in range(nr):
         for ib in range(ia + 1, nr):
             if reach_set[ia].isdisjoint(lanelets[ib]):
                 continue
-            reach = CONFLICT_DIST + 2.0 * CUT_MAX
-            d, jb = trees[ib].query(routes[ia].xy, distance_upper_bound=reach)
-            jb = np.minimum(jb, len(routes[ib].xy) - 1)
-            close_a = d < CONFLICT_DIST + np.abs(routes[ia].cut) + np.abs(routes[ib].cut[jb])
-            close_a &= ~excluded(ia, ib, jb) & conflicting(sample_ll[ia], sample_ll[ib][jb])
+            bound = CONFLICT_DIST + reach[ia].max() + reach[ib].max()
+            close_a, jb, d = close(ia, ib, bound)
             if not close_a.any():
                 continue
-            d2, ja = trees[ia].query(routes[ib].xy, distance_upper_bound=reach)
-            ja = np.minimum(ja, len(routes[ia].xy) - 1)
-            close_b = d2 < CONFLICT_DIST + np.abs(routes[ib].cut) + np.abs(routes[ia].cut[ja])
-            close_b &= ~excluded(ib, ia, ja) & conflicting(sample_ll[ib], sample_ll[ia][ja])
+            close_b, _, _ = close(ib, ia, bound)
             iv_b = _intervals(close_b)
             a_yields = any((x, y) in yields for x in lanelets[ia] for y in lanelets[ib])
             b_yields = any((y, x) in yields for x in lanelets[ia] for y in lanelets[ib])

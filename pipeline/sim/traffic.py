@@ -8,9 +8,11 @@ import numpy as np
 
 from pipeline.sim.routes import RoadNetwork
 from pipeline.sim.config import (
-    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, DT, QUEUE_GAP, SPAWN_RETRY_S,
-    STOP_LINE_GAP, SimConfig,
+    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, COOLNESS, DT, LATERAL_CLEARANCE,
+    MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS, SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN,
+    WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
 )
+from pipeline.sim.geometry import boxes_overlap
 from pipeline.sim.tables import RouteTables, route_tables
 
 
@@ -19,7 +21,7 @@ class Vehicles:
     """Every vehicle slot's state, as flat arrays of one length (slot = world * capacity + k): whether it holds a
     vehicle, its route, position s along it (m), speed v (m/s), all-way-stop and conflict-negotiation state, and
     its constants (drawn at arrival): desired speed factor, IDM a (m/s^2), T (s), s0 (m), size (m), lateral
-    offsets."""
+    line and offsets."""
 
     active: np.ndarray  # bool
     waiting: np.ndarray  # bool: yielding (waiting for a priority vehicle) in the last step
@@ -28,6 +30,7 @@ class Vehicles:
     route: np.ndarray  # int64
     s: np.ndarray
     v: np.ndarray
+    acc: np.ndarray  # acceleration of the last step (m/s^2)
     next_stop: np.ndarray  # int64: index of the next all-way-stop line on the route
     stop_timer: np.ndarray  # s stood at that line
     arrive_c: np.ndarray  # int64: next conflict cluster (index on the route, -1: none)
@@ -40,6 +43,7 @@ class Vehicles:
     width: np.ndarray
     lat_amp: np.ndarray  # [n, 2] m: the two lateral sinusoids
     cut_share: np.ndarray  # share (0..1) of the route's curve-cutting offset the driver takes
+    lane_pref: np.ndarray  # -1..1: the driver's own line, as a share of the lateral room to the right (< 0) or left
     lat_k: np.ndarray  # [n, 2] rad/m
     lat_ph: np.ndarray  # [n, 2] rad
 
@@ -49,9 +53,9 @@ class Vehicles:
         return cls(
             active=np.zeros(n, dtype=bool), waiting=np.zeros(n, dtype=bool), zone_stop=np.full(n, np.inf),
             vid=np.zeros(n, dtype=np.int64), route=np.zeros(n, dtype=np.int64), s=np.zeros(n), v=np.zeros(n),
-            next_stop=np.zeros(n, dtype=np.int64), stop_timer=np.zeros(n), arrive_c=np.full(n, -1, dtype=np.int64),
+            acc=np.zeros(n), next_stop=np.zeros(n, dtype=np.int64), stop_timer=np.zeros(n), arrive_c=np.full(n, -1, dtype=np.int64),
             arrive_t=np.full(n, np.inf), v0f=np.ones(n), a=np.ones(n), T=np.ones(n), s0=np.ones(n), length=np.ones(n),
-            width=np.ones(n), lat_amp=np.zeros((n, 2)), cut_share=np.zeros(n), lat_k=np.ones((n, 2)),
+            width=np.ones(n), lat_amp=np.zeros((n, 2)), cut_share=np.zeros(n), lane_pref=np.zeros(n), lat_k=np.ones((n, 2)),
             lat_ph=np.zeros((n, 2)),
         )
 
@@ -67,6 +71,24 @@ def idm_acceleration(v: np.ndarray, v0: np.ndarray, a: np.ndarray, T: np.ndarray
         star = gmin + np.maximum(v * T + v * (v - vl) / sqab, 0.0)
         inter = np.maximum(inter, np.where(np.isfinite(g), (star / np.maximum(g, 0.1)) ** 2, 0.0))
     return np.clip(a * (1.0 - (v / v0) ** 4 - inter), -max_decel, a)
+
+
+def enhanced_idm(acc_idm: np.ndarray, v: np.ndarray, a: np.ndarray, gap: np.ndarray, v_l: np.ndarray, a_l: np.ndarray,
+                 comfortable_decel: float) -> np.ndarray:
+    """The enhanced IDM's acceleration (m/s^2; Kesting, Treiber and Helbing, 2010, the ACC model): where the IDM's
+    ``acc_idm`` brakes harder than the constant-acceleration heuristic (CAH) says the situation needs (a leader that
+    appears at a short gap while not closing in, as at a merge), a blend of the two that brakes about as much as the
+    CAH; otherwise the IDM. ``gap`` bumper gap (m, +inf: none), ``v_l`` and ``a_l`` the leader's speed (m/s) and
+    acceleration (m/s^2), ``a`` the IDM's maximum acceleration."""
+    al = np.minimum(a_l, a)
+    g = np.where(np.isfinite(gap), np.maximum(gap, 0.1), 1.0)
+    denom = v_l**2 - 2.0 * g * al
+    quiet = (v_l * (v - v_l) <= -2.0 * g * al) & (denom > 1e-9)
+    cah = np.where(quiet, v**2 * al / np.where(quiet, denom, 1.0), al - np.maximum(v - v_l, 0.0) ** 2 / (2.0 * g))
+    cah = np.where(np.isfinite(gap), cah, np.inf)
+    b = comfortable_decel
+    blend = (1.0 - COOLNESS) * acc_idm + COOLNESS * (cah + b * np.tanh((acc_idm - cah) / b))
+    return np.where(~np.isfinite(gap) | (acc_idm >= cah), acc_idm, blend)
 
 
 class VehicleGroup:
@@ -95,17 +117,19 @@ def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np
 
 
 def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
-            c: VehicleGroup) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            c: VehicleGroup) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
 
     Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
     leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
     is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
-    the follower is yielding. A follower never leads itself (strictly ahead).
+    the follower is yielding, and the leader's index in ``c`` (-1: none, or a yield wait). A follower never leads
+    itself (strictly ahead).
     """
     t, cfg = tab, cfg
     n = len(f.s)
     gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
+    lead_of = np.full(n, -1, dtype=np.int64)
     if n and len(c.s):
         ii, jj = _same_world_pairs(f.w, c.w, n_worlds)
         ra, rb = f.r[ii], c.r[jj]
@@ -135,7 +159,11 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
             # one not yet at that zone's cluster is not a virtual leader.
             near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
             ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
-            d_all = np.minimum(d_all, np.where(ok & (on_run | near), ahead, np.inf))
+            # A virtual leader's gap is relaxed by a share of its distance to the run beyond MERGE_RELAX_FREE m, so
+            # the follower drops back over the whole approach (gently) rather than at the run, and is in order
+            # before the two lines come close.
+            relaxed = ahead + MERGE_RELAX * np.maximum(b0 - sj - MERGE_RELAX_FREE, 0.0)
+            d_all = np.minimum(d_all, np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf))
             # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
             real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
             d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
@@ -175,8 +203,87 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
         fi, cj = ii[sel], jj[sel]
         gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
         v_l[fi] = c.v[cj]
+        lead_of[fi] = cj
     use_wait = wait < gap
-    return np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait
+    return (np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait,
+            np.where(use_wait, -1, lead_of))
+
+
+def leader_cycle_breakers(lead: np.ndarray, vid: np.ndarray) -> np.ndarray:
+    """Per vehicle: whether it is the oldest (smallest ``vid``) of a cycle of the follower -> leader map ``lead``
+    (index of each vehicle's leader, -1: none); one per cycle. Pointer doubling: after ``2^k >= n`` steps every
+    chain that never ends sits on its cycle, so the image of that map is exactly the set of cycle members."""
+    n = len(lead)
+    out = np.zeros(n, dtype=bool)
+    if n < 2 or not (lead >= 0).any():
+        return out
+    rounds = int(np.ceil(np.log2(n))) + 1
+    far = lead.copy()
+    for _ in range(rounds):
+        far = np.where(far >= 0, far[np.maximum(far, 0)], -1)
+    on_cycle = np.zeros(n, dtype=bool)
+    on_cycle[far[far >= 0]] = True
+    if not on_cycle.any():
+        return out
+    # The smallest vid over each cycle (the successor of a cycle member is a member), by doubling too.
+    low, step = np.where(on_cycle, vid, np.iinfo(np.int64).max), np.where(on_cycle, lead, np.arange(n))
+    for _ in range(rounds):
+        low = np.minimum(low, low[step])
+        step = step[step]
+    return on_cycle & (vid == low)
+
+
+def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
+                    ignored: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
+    world ascending), the bumper gap (m, +inf: none) and speed along its heading (m/s) of a car of its world whose
+    footprint, grown by :data:`WATCH_MARGIN`, would touch its own within :data:`WATCH_HORIZON` s at constant
+    velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
+    other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
+    catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
+    ``ignored`` are nobody's obstacle here."""
+    n = len(vid)
+    gap, v_seen = np.full(n, np.inf), np.zeros(n)
+    if n < 2:
+        return gap, v_seen
+    ii, jj = _same_world_pairs(snap["world"], snap["world"], n_worlds)
+    p = np.column_stack([snap["x"], snap["y"]])
+    vel = np.column_stack([snap["vx"], snap["vy"]])
+    reach = WATCH_RANGE
+    near = (ii != jj) & (np.abs(p[ii] - p[jj]).max(axis=1) < reach)
+    if ignored is not None:
+        near &= ~ignored[jj]
+    ii, jj = ii[near], jj[near]
+    if not len(ii):
+        return gap, v_seen
+    h = np.column_stack([np.cos(snap["psi"]), np.sin(snap["psi"])])
+    d = p[jj] - p[ii]
+    ahead_i = (h[ii] * d).sum(axis=1)  # how far j lies ahead of i along i's heading (m)
+    ahead_j = -(h[jj] * d).sum(axis=1)
+    behind = (ahead_i > ahead_j) | ((ahead_i == ahead_j) & (vid[ii] > vid[jj]))
+    ii, jj, d, ahead_i = ii[behind], jj[behind], d[behind], ahead_i[behind]
+    half = np.column_stack([0.5 * snap["length"] + WATCH_MARGIN[0], 0.5 * snap["width"] + WATCH_MARGIN[1]])
+    # Cheap first: the circles round the two footprints must meet within the horizon (closest approach of
+    # the relative motion d + tau dv, tau in [0, horizon]).
+    dv = vel[jj] - vel[ii]
+    tau = np.clip(-(d * dv).sum(axis=1) / np.maximum((dv * dv).sum(axis=1), 1e-9), 0.0, WATCH_HORIZON[-1])
+    radius = np.hypot(half[:, 0], half[:, 1])
+    meet = np.hypot(*(d + tau[:, None] * dv).T) < radius[ii] + radius[jj]
+    ii, jj, ahead_i = ii[meet], jj[meet], ahead_i[meet]
+    if not len(ii):
+        return gap, v_seen
+    # One separating-axis test for every pair at every time of the horizon.
+    taus = np.repeat(np.asarray(WATCH_HORIZON), len(ii))[:, None]
+    i4, j4 = np.tile(ii, len(WATCH_HORIZON)), np.tile(jj, len(WATCH_HORIZON))
+    hit = boxes_overlap(p[i4] + taus * vel[i4], snap["psi"][i4], half[i4], p[j4] + taus * vel[j4], snap["psi"][j4], half[j4])
+    touch = hit.reshape(len(WATCH_HORIZON), len(ii)).any(axis=0)
+    ii, jj, ahead_i = ii[touch], jj[touch], ahead_i[touch]
+    g = ahead_i - 0.5 * (snap["length"][ii] + snap["length"][jj])
+    vj = np.maximum((h[ii] * vel[jj]).sum(axis=1), 0.0)
+    np.minimum.at(gap, ii, g)
+    first = g == gap[ii]
+    v_seen[ii[first]] = vj[first]
+    return gap, v_seen
 
 
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
@@ -300,6 +407,10 @@ class TrafficSim:
         self.time = 0.0
         self.next_arrival = rng.exponential(1.0 / cfg.arrival_rate, (self.n_worlds, len(entries)))
         self.pending_route = np.full((self.n_worlds, len(entries)), -1, dtype=np.int64)
+        # Route choice per (world, entry): a shuffled deck of the entry's routes, dealt in turn and shuffled anew
+        # once dealt out, so that every route of an entry is driven as often as the others, not only on average.
+        self.deck = np.zeros((self.n_worlds, len(entries), self.entry_routes.shape[1]), dtype=np.int64)
+        self.deck_pos = np.zeros((self.n_worlds, len(entries)), dtype=np.int64)
         self.veh = Vehicles.empty(self.n_worlds * self.cap)
         self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
 
@@ -337,21 +448,42 @@ class TrafficSim:
         idx, grp = self._active_group()
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
-            gap, v_l, hard_gap, waiting = leaders(self.tab, self.cfg, self.n_worlds, grp, grp)
+            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp)
+            # A closed chain of leaders (each projected just ahead of the next at merges) would stand for ever:
+            # its oldest car drives on without its leader (the footprint watch below still stops it short of a car).
+            free = leader_cycle_breakers(lead, self.veh.vid[idx])
+            gap, v_l, lead = np.where(free, np.inf, gap), np.where(free, 0.0, v_l), np.where(free, -1, lead)
+            a_l = np.where(lead >= 0, self.veh.acc[idx[np.maximum(lead, 0)]], 0.0)
             self._latch_arrivals(idx)
             zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l)
             yielding = zone_wait < gap
             gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
+            a_l = np.where(yielding, 0.0, a_l)
             hard_gap = np.minimum(hard_gap, zone_wait + 0.3)
+            # What the driver sees: a car about to touch its footprint (a situation the route tables miss).
+            # A car standing at a wait point is left to the grant that stops it there (yielding to it from inside a
+            # cluster could hold both for ever).
+            parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
+            seen_gap, seen_v = footprint_watch(self.snapshot(idx), self.veh.vid[idx], self.n_worlds, parked)
+            seen = seen_gap < gap
+            gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
+            yielding = yielding | seen
             stop_s = t.stops[r, self.veh.next_stop[idx]]
             stop_gap = stop_s - (s + 0.5 * L)
             a, T, s0 = self.veh.a[idx], self.veh.T[idx], self.veh.s0[idx]
             fi, fw = t.index(r, s)
             env = t.lerp(t.env, fi, fw)
             v0 = np.maximum(np.minimum(self.veh.v0f[idx] * t.lerp(t.limit, fi, fw), env), 0.5)
-            # The stop line is a standing obstacle approached to within STOP_LINE_GAP.
-            acc = idm_acceleration(v, v0, a, T, cfg.comfortable_decel, cfg.max_decel,
-                                   [(gap, v_l, s0), (stop_gap, np.zeros_like(v), STOP_LINE_GAP)])
+            # The leader (or the wait point) through the enhanced IDM; the stop line is a standing obstacle
+            # approached to within STOP_LINE_GAP.
+            acc_lead = idm_acceleration(v, v0, a, T, cfg.comfortable_decel, cfg.max_decel, [(gap, v_l, s0)])
+            # The heuristic's calm is for a vehicle leader at a safe distance (closer than s0 / 2 the plain IDM
+            # brakes) and for a wait point (a yield or a conflict cluster: a standing obstacle).
+            calm = ((lead >= 0) & (gap > 0.5 * s0)) | yielding | waiting
+            acc_lead = np.where(calm, enhanced_idm(acc_lead, v, a, gap, v_l, a_l, cfg.comfortable_decel), acc_lead)
+            acc_stop = idm_acceleration(v, v0, a, T, cfg.comfortable_decel, cfg.max_decel,
+                                        [(stop_gap, np.zeros_like(v), STOP_LINE_GAP)])
+            acc = np.clip(np.minimum(acc_lead, acc_stop), -cfg.max_decel, a)
             v_new = np.clip(v + acc * DT, 0.0, env)
             ds = 0.5 * (v + v_new) * DT
             # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
@@ -368,6 +500,7 @@ class TrafficSim:
             self.veh.stop_timer[idx] = np.where(done, 0.0, timer)
             self.veh.s[idx] = s + ds
             self.veh.v[idx] = v_new
+            self.veh.acc[idx] = (v_new - v) / DT
             self.veh.waiting[idx] = waiting
             self.veh.zone_stop[idx] = np.where(yielding, s + 0.5 * L + zone_wait, np.inf)
             self.veh.active[idx] = self.veh.s[idx] < t.length[r]
@@ -384,7 +517,14 @@ class TrafficSim:
         need = np.flatnonzero(due & (self.pending_route < 0))
         if len(need):
             e = need % due.shape[1]
-            pick = rng.integers(0, self.entry_nroutes[e])
+            decks, pos = self.deck.reshape(-1, self.deck.shape[2]), self.deck_pos.reshape(-1)
+            fresh = need[pos[need] == 0]
+            if len(fresh):
+                keys = rng.random((len(fresh), decks.shape[1]))
+                keys[np.arange(decks.shape[1])[None, :] >= self.entry_nroutes[fresh % due.shape[1]][:, None]] = np.inf
+                decks[fresh] = np.argsort(keys, axis=1, kind="stable")
+            pick = decks[need, pos[need]]
+            pos[need] = (pos[need] + 1) % self.entry_nroutes[e]
             self.pending_route.flat[need] = self.entry_routes[e, pick]
         wd = np.flatnonzero(due.any(axis=1))
         ed = due[wd].argmax(axis=1)
@@ -402,8 +542,11 @@ class TrafficSim:
         idx, act = self._active_group()
         # The newcomer as a follower: room for it at the start of its route (it may enter slower).
         new = VehicleGroup(wd, np.full(n, -0.01), route, length, v)
-        gap, v_l, _, waiting = leaders(self.tab, self.cfg, self.n_worlds, new, act)
-        short = gap < s0 + v * T
+        gap, v_l, _, waiting, _ = leaders(self.tab, self.cfg, self.n_worlds, new, act)
+        # Short: closer than the IDM's desired gap (its closing term with the smallest a), so that no newcomer
+        # brakes harder than comfortably at once.
+        closing = v * np.maximum(v - v_l, 0.0) / (2.0 * np.sqrt(cfg.max_accel[0] * cfg.comfortable_decel))
+        short = gap < s0 + v * T + closing
         v = np.where(short, np.minimum(np.minimum(v, v_l), np.sqrt(2.0 * cfg.comfortable_decel * np.maximum(gap - s0, 0.0))), v)
         ok = ~((gap < s0 + v * T) | (gap < s0))
         # The newcomer as a leader: it must not appear closer than s0 + v T ahead of anyone
@@ -411,7 +554,7 @@ class TrafficSim:
         sub = np.flatnonzero(np.isin(act.w, wd))
         if len(sub):
             fol = idx[sub]
-            g_back, _, _, _ = leaders(self.tab, self.cfg, self.n_worlds, 
+            g_back, *_ = leaders(self.tab, self.cfg, self.n_worlds, 
                 VehicleGroup(act.w[sub], act.s[sub], act.r[sub], act.L[sub], act.v[sub]),
                 VehicleGroup(wd, np.zeros(n), route, length, v, waiting),
             )
@@ -430,7 +573,7 @@ class TrafficSim:
         self.veh.active[slot], self.veh.waiting[slot], self.veh.zone_stop[slot] = True, waiting[ok], np.inf
         self.veh.vid[slot] = self.n_spawned + np.arange(m)
         self.n_spawned += m
-        self.veh.route[slot], self.veh.s[slot], self.veh.v[slot] = route[ok], 0.0, v[ok]
+        self.veh.route[slot], self.veh.s[slot], self.veh.v[slot], self.veh.acc[slot] = route[ok], 0.0, v[ok], 0.0
         self.veh.next_stop[slot], self.veh.stop_timer[slot] = 0, 0.0
         self.veh.arrive_c[slot], self.veh.arrive_t[slot] = -1, np.inf
         self.veh.v0f[slot], self.veh.a[slot], self.veh.T[slot], self.veh.s0[slot] = v0f[ok], rng.uniform(*cfg.max_accel, m), T[ok], s0[ok]
@@ -439,6 +582,7 @@ class TrafficSim:
         self.veh.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
         self.veh.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
         self.veh.cut_share[slot] = rng.uniform(0.0, 1.0, m)
+        self.veh.lane_pref[slot] = rng.uniform(-1.0, 1.0, m) * float(__import__('os').environ.get('LAT', 1))
 
     def _spawn_blocked(self, wd: np.ndarray, route: np.ndarray, length: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Per newcomer (world ``wd``, route, length m, speed m/s): whether it must not appear yet.
@@ -465,8 +609,8 @@ class TrafficSim:
 
     # ---------------------------------------------------------------- output
     def snapshot(self, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Active vehicles now (or the slots ``idx``, ascending): world, id, x, y (m), vx, vy (m/s),
-        psi (rad), length, width (m)."""
+        """Active vehicles now (or the slots ``idx``, ascending): world, id, route (index into the network's
+        routes), x, y (m), vx, vy (m/s), psi (rad), length, width (m)."""
         t = self.tab
         idx = np.flatnonzero(self.veh.active) if idx is None else idx
         r, s, v = self.veh.route[idx], self.veh.s[idx], self.veh.v[idx]
@@ -475,9 +619,20 @@ class TrafficSim:
         th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.line_curv, fi, fw)
         amp, k, ph = self.veh.lat_amp[idx], self.veh.lat_k[idx], self.veh.lat_ph[idx]
         arg = k * s[:, None] + ph
-        f = self.veh.cut_share[idx]
-        d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw)
-        dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw)
+        # The driver's own line: a share u of the room to one side (the car's side LATERAL_CLEARANCE m inside the
+        # bound, the sinusoids included), blended with the curve-cutting line by 1 - |u|.
+        u = self.veh.lane_pref[idx]
+        margin = 0.5 * self.veh.width[idx] + LATERAL_CLEARANCE + amp.sum(axis=1)
+        left = u >= 0.0
+        # The room's positive part, rounded off over ROOM_SOFTNESS m so that the line's slope stays continuous.
+        excess = np.where(left, t.lerp(t.room_left, fi, fw), t.lerp(t.room_right, fi, fw)) - margin
+        root = np.sqrt(excess**2 + ROOM_SOFTNESS**2)
+        room = 0.5 * (excess + root)
+        room_slope = 0.5 * (1.0 + excess / root) * np.where(left, t.lerp(t.room_left_slope, fi, fw),
+                                                            t.lerp(t.room_right_slope, fi, fw))
+        f = self.veh.cut_share[idx] * (1.0 - np.abs(u))
+        d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw) + u * room
+        dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw) + u * room_slope
         c, sn = np.cos(th), np.sin(th)
         # Direction of motion of the offset path p + d n: (1 - kappa d) t + d' n.
         ux = (1.0 - kappa * d) * c - dd * sn
@@ -485,6 +640,7 @@ class TrafficSim:
         return {
             "world": idx // self.cap,
             "vid": self.veh.vid[idx],
+            "route": r,
             "x": px - d * sn,
             "y": py + d * c,
             "vx": v * ux,

@@ -3,7 +3,8 @@
 Reads params ``data.maps_dir`` and the ``simulate`` section (``out_dir``, ``seed``, ``profile``,
 ``profiles.<profile>.train_samples|val_cases`` keyed by task short name, and the simulator knobs
 of :class:`pipeline.sim.simulate.SimConfig`). Writes ``<out_dir>/train/<SCENARIO>_train.csv`` and
-``<out_dir>/val/<SCENARIO>_val.csv`` atomically, for one scenario or (default) all eight. Refuses an
+``<out_dir>/val/<SCENARIO>_val.csv`` atomically, and the route counter ``<out_dir>/routes/<SCENARIO>.json`` (tracks
+written per entry-exit route and split: metadata, not INTERACTION columns), for one scenario or (default) all eight. Refuses an
 ``out_dir`` holding files it did not write (:mod:`pipeline.sim.output`), and a ``simulate`` section that
 :class:`pipeline.sim.config.SimulateParams` refuses (unknown keys with a did-you-mean, types, ranges).
 """
@@ -21,6 +22,7 @@ import typer
 from rich.console import Console
 
 from pipeline.errors import clean_errors
+from pipeline.io import write_json
 from pipeline.data.interaction import write_tracks
 from pipeline.data.maps import load_scenario_map
 from pipeline.params import DataParams, field_value, parse, stage_params
@@ -57,7 +59,8 @@ def main(
     counts = {sc: section.counts(shorts[sc], source) for sc in scenarios}
     out_dir = Path(section.out_dir)
     # refuse a foreign out_dir before simulating; the marker lists the files before they are written
-    claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")])
+    claim_out_dir(out_dir, [f"{split}/{sc}_{split}.csv" for sc in scenarios for split in ("train", "val")]
+                  + [f"routes/{sc}.json" for sc in scenarios])
     for sc in scenarios:
         cfg = configs[sc]
         n_train, n_val = counts[sc]
@@ -68,11 +71,14 @@ def main(
                 "train": progress.add_task(f"{sc} train: samples", total=n_train),
                 "val": progress.add_task(f"{sc} val: cases", total=n_val),
             }
+            routes: list[dict[str, int]] = []
             tables = simulate_scenario(
-                lmap, sc, n_train, n_val, section.seed, cfg, progress=lambda split, k: progress.advance(bars[split], k)
+                lmap, sc, n_train, n_val, section.seed, cfg, progress=lambda split, k: progress.advance(bars[split], k),
+                routes=routes,
             )
         for split, df in tables.items():
             write_tracks(df, out_dir / split / f"{sc}_{split}.csv", float_precision=3)
+        write_json(out_dir / "routes" / f"{sc}.json", {"scenario": sc, "routes": routes})
         console.print(
             f"{sc}: train {tables['train']['case_id'].n_unique()} cases, val {tables['val']['case_id'].n_unique()} "
             f"cases, {time.perf_counter() - start:.1f} s",

@@ -1,0 +1,143 @@
+"""The simulator's driver model, piece by piece: the enhanced IDM, the footprint watch, the route deck, the route
+counter, conflict zones on a second pass of a route, and the lateral room of a driver's own line."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import lanelet2
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.data.maps import load_scenario_map
+from pipeline.sim.config import DT, SimConfig, split_rng
+from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet_paths, lateral_room, vehicle_rules
+from pipeline.sim.simulate import simulate_scenario
+from pipeline.sim.tables import route_tables
+from pipeline.sim.traffic import TrafficSim, enhanced_idm, footprint_watch, idm_acceleration
+
+MAPS = "data/maps"
+B = 2.0  # comfortable deceleration (m/s^2)
+
+
+def _idm(v, v_l, gap, a=1.5, T=1.4, s0=2.0, v0=15.0):
+    v, v_l, gap = (np.atleast_1d(np.asarray(x, dtype=float)) for x in (v, v_l, gap))
+    return idm_acceleration(v, np.full_like(v, v0), np.full_like(v, a), np.full_like(v, T), B, 6.0, [(gap, v_l, np.full_like(v, s0))])
+
+
+def test_enhanced_idm_is_the_idm_where_the_idm_does_not_overreact() -> None:
+    """Free road and a leader far ahead: the CAH asks for no more than the IDM, so the IDM's value is kept."""
+    v, v_l, gap = np.array([10.0, 10.0]), np.array([10.0, 12.0]), np.array([np.inf, 80.0])
+    idm = _idm(v, v_l, gap)
+    out = enhanced_idm(idm, v, np.full(2, 1.5), gap, v_l, np.zeros(2), B)
+    np.testing.assert_array_equal(out, idm)
+
+
+def test_enhanced_idm_calms_a_merge_but_still_stops_for_a_standing_obstacle() -> None:
+    """A leader that appears 5 m ahead at the follower's own speed (a merge): the IDM brakes at its limit, the
+    enhanced IDM gently (the gap is not closing). A standing obstacle 20 m ahead at 10 m/s: it brakes at least as
+    hard as the kinematic need v^2 / (2 gap), so the car stops before it."""
+    a = np.full(1, 1.5)
+    merge = enhanced_idm(_idm(10.0, 10.0, 5.0), np.array([10.0]), a, np.array([5.0]), np.array([10.0]), np.zeros(1), B)
+    assert _idm(10.0, 10.0, 5.0)[0] <= -5.9 and -B - 0.01 * 6.0 <= merge[0] < 0.0  # 1 % of the IDM stays in the blend
+    idm = _idm(10.0, 0.0, 20.0)
+    stop = enhanced_idm(idm, np.array([10.0]), a, np.array([20.0]), np.zeros(1), np.zeros(1), B)
+    assert idm[0] <= stop[0] <= -(10.0**2) / (2 * 20.0)
+
+
+def _snap(x, y, psi, v, length=4.5, width=1.8):
+    n = len(x)
+    psi = np.asarray(psi, dtype=float)
+    return {"world": np.zeros(n, dtype=np.int64), "x": np.asarray(x, float), "y": np.asarray(y, float),
+            "psi": psi, "vx": np.asarray(v, float) * np.cos(psi), "vy": np.asarray(v, float) * np.sin(psi),
+            "length": np.full(n, length), "width": np.full(n, width)}
+
+
+def test_footprint_watch_makes_the_car_behind_yield() -> None:
+    """Crossing at right angles, car 0 heading east 6 m short of car 1's path: car 0 sees car 1 (its gap along
+    its heading), car 1 sees nothing. Rear-end: only the follower sees the leader. Two cars side by side in
+    adjacent lanes (3.5 m apart) and a car far ahead see nothing."""
+    snap = _snap([0.0, 6.0], [0.0, -3.0], [0.0, np.pi / 2], [8.0, 6.0])
+    gap, v_seen = footprint_watch(snap, np.array([0, 1]), 1)
+    assert np.isfinite(gap[0]) and not np.isfinite(gap[1])
+    assert gap[0] == pytest.approx(6.0 - 4.5) and v_seen[0] == pytest.approx(0.0, abs=1e-9)
+    rear = footprint_watch(_snap([0.0, 6.0], [0.0, 0.0], [0.0, 0.0], [12.0, 2.0]), np.array([0, 1]), 1)[0]
+    assert np.isfinite(rear[0]) and not np.isfinite(rear[1])
+    apart = footprint_watch(_snap([0.0, 0.0, 40.0], [0.0, 3.5, 0.0], [0.0, 0.0, 0.0], [10.0, 10.0, 10.0]),
+                            np.array([0, 1, 2]), 1)[0]
+    assert not np.isfinite(apart).any()
+
+
+@pytest.mark.slow
+def test_route_deck_drives_every_route_of_an_entry_in_turn() -> None:
+    """Every route of an entry is dealt once before any is dealt again (per world): over the arrivals of a run the
+    number of vehicles per route of one entry differs by at most one, plus the one still pending."""
+    sc = "DR_USA_Intersection_MA"
+    net = build_network(load_scenario_map(MAPS, sc), sc)
+    sim = TrafficSim(net, replace(SimConfig(), arrival_rate=0.3), split_rng(0, sc, "train"), n_worlds=3)
+    seen: dict[int, int] = {}
+    for _ in range(int(200 / DT)):
+        sim.step()
+        for slot in np.flatnonzero(sim.veh.active):
+            seen.setdefault(int(sim.veh.vid[slot]), int(slot // sim.cap) * 10_000 + int(sim.veh.route[slot]))
+    counts: dict[tuple[int, int], int] = {}
+    for key in seen.values():
+        world, route = divmod(key, 10_000)
+        counts[world, route] = counts.get((world, route), 0) + 1
+    for world in range(3):
+        for e in range(len(sim.entry_nroutes)):
+            per_route = [counts.get((world, int(r)), 0) for r in sim.entry_routes[e, : sim.entry_nroutes[e]]]
+            assert max(per_route) - min(per_route) <= 2, (world, e, per_route)
+            assert min(per_route) >= 1
+
+
+@pytest.mark.slow
+def test_route_counter_counts_the_written_tracks() -> None:
+    """The route counter: one record per entry-exit route, and its train and val counts add up to the tracks
+    (case, track) of the written tables."""
+    sc = "DR_USA_Roundabout_FT"
+    lmap = load_scenario_map(MAPS, sc)
+    routes: list[dict[str, int]] = []
+    tables = simulate_scenario(lmap, sc, 40, 4, seed=1, cfg=replace(SimConfig(), warmup_s=20.0), routes=routes)
+    net = build_network(lmap, sc)
+    assert [(r["entry"], r["exit"]) for r in routes] == [(r.entry, r.exit) for r in net.routes]
+    for split in ("train", "val"):
+        assert sum(r[f"{split}_tracks"] for r in routes) == tables[split].select("case_id", "track_id").n_unique()
+
+
+@pytest.mark.slow
+def test_a_route_round_the_ring_has_a_zone_where_it_crosses_its_entry_neighbour() -> None:
+    """FT: the route from lanelet 30025 round the ring to exit 30007 crosses, near its entry, the lanelet by
+    which the route from 30011 leaves for the same exit; the nearest sample of the first route there is its own
+    later pass beside the second, so only a search over its other passes finds the crossing (an overlap of two
+    cars at right angles before the fix)."""
+    sc = "DR_USA_Roundabout_FT"
+    net = build_network(load_scenario_map(MAPS, sc), sc)
+    tab = route_tables(net, SimConfig())
+    idx = {(r.entry, r.exit): i for i, r in enumerate(net.routes)}
+    a, b = idx[30025, 30007], idx[30011, 30007]
+    assert tab.has_zone[a, b] and tab.has_zone[b, a]
+
+
+@pytest.mark.slow
+def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
+    """A driver's room on either side is at most the distance from the driving line to the nearest left / right
+    bound of its lanelets, and at least zero; on FT's wide ring it leaves the widest car (2.1 m) about 2 m to
+    move."""
+    sc = "DR_USA_Roundabout_FT"
+    lmap = load_scenario_map(MAPS, sc)
+    net = build_network(lmap, sc)
+    paths = {(p[0].id, p[-1].id): p for p in lanelet_paths(lmap)}
+    widest = 0.0
+    for route in net.routes:
+        path = paths[route.entry, route.exit]
+        for room, side in ((route.room_left, "leftBound"), (route.room_right, "rightBound")):
+            pts = np.concatenate([_resample(_polyline(getattr(ll, side)), DS)[0] for ll in path])
+            raw, _ = cKDTree(pts).query(route.xy)
+            assert (room >= -1e-9).all() and (room <= raw + 1e-6).all()
+        widest = max(widest, float((route.room_left + route.room_right).max()))
+    assert widest > 4.0
+    graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
+    left, right = lateral_room(net.routes[0].xy, net.routes[0].heading, paths[net.routes[0].entry, net.routes[0].exit], graph)
+    np.testing.assert_array_equal(left, net.routes[0].room_left)
+    np.testing.assert_array_equal(right, net.routes[0].room_right)
