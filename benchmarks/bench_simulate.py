@@ -42,7 +42,10 @@ import json, sys, time
 from pathlib import Path
 from pipeline.data.interaction import write_tracks
 from pipeline.data.maps import load_scenario_map
-from pipeline.sim.config import SimConfig
+try:
+    from pipeline.sim.config import SimConfig
+except ModuleNotFoundError:  # a checkout from before the simulator's split (485f5b1: the config in simulate.py)
+    from pipeline.sim.simulate import SimConfig
 from pipeline.sim.simulate import simulate_scenario
 maps_dir, scenario, n_train, n_val, seed, section, out = sys.argv[1:8]
 lmap = load_scenario_map(maps_dir, scenario)

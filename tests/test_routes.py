@@ -1,6 +1,8 @@
 """Route extraction on the real maps: counts, geometry, speed limits, stop lines, ZS split."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -14,11 +16,18 @@ COUNTS = {"MA": (8, 7, 35), "FT": (7, 6, 42), "LN": (6, 7, 42), "ZS2": (7, 7, 23
           "EP0": (8, 7, 37), "GL": (9, 8, 46)}
 
 
+@functools.cache
+def _network(scenario: str, split: str | None = None):
+    """The map of ``scenario`` and its road network for ``split`` (default: the scenario's own), built once per
+    module: several tests read the same networks and none changes them."""
+    lmap = load_scenario_map(MAPS, scenario)
+    return lmap, build_network(lmap, split or scenario)
+
+
 @pytest.mark.parametrize("short", sorted(COUNTS))
 def test_route_counts(short: str) -> None:
     task = next(t for t in PAPER_STREAM.tasks if t.short == short)
-    lmap = load_scenario_map(MAPS, task.scenario)
-    net = build_network(lmap, "whole-map")  # no direction split
+    _, net = _network(task.scenario, "whole-map")  # no direction split
     assert (len(net.entries), len(net.exits), len(net.routes)) == COUNTS[short]
     for r in net.routes:
         assert r.entry in net.entries and r.exit in net.exits
@@ -28,9 +37,8 @@ def test_route_counts(short: str) -> None:
 
 
 def test_zs_split_by_direction() -> None:
-    lmap = load_scenario_map(MAPS, "DR_CHN_Merging_ZS0")
-    zs0 = build_network(lmap, "DR_CHN_Merging_ZS0").routes
-    zs2 = build_network(lmap, "DR_CHN_Merging_ZS2").routes
+    zs0 = _network("DR_CHN_Merging_ZS0")[1].routes
+    zs2 = _network("DR_CHN_Merging_ZS0", "DR_CHN_Merging_ZS2")[1].routes
     assert len(zs0) + len(zs2) == 23 and zs0 and zs2
     assert all(np.cos(r.mean_heading) < -0.9 for r in zs0)
     assert all(np.cos(r.mean_heading) > 0.9 for r in zs2)
@@ -38,7 +46,7 @@ def test_zs_split_by_direction() -> None:
 
 
 def test_speed_limits_and_stop_lines() -> None:
-    ma = build_network(load_scenario_map(MAPS, "DR_USA_Intersection_MA"), "DR_USA_Intersection_MA")
+    ma = _network("DR_USA_Intersection_MA")[1]
     limit = ma.routes[0].speed_limit
     assert np.allclose(limit, 40 * 0.44704, atol=0.01)  # 40 mph sign
     assert sum(len(r.stop_s) > 0 for r in ma.routes) >= len(ma.routes) // 2  # all-way stop
@@ -47,7 +55,7 @@ def test_speed_limits_and_stop_lines() -> None:
         env = speed_cap(r, 2.5, 2.0)
         assert np.all(env <= r.speed_limit + 1e-9)
         assert np.all(env**2 * np.abs(r.curvature) <= 2.5 + 1e-6)
-    ft = build_network(load_scenario_map(MAPS, "DR_USA_Roundabout_FT"), "DR_USA_Roundabout_FT")
+    ft = _network("DR_USA_Roundabout_FT")[1]
     assert all(len(r.stop_s) == 0 for r in ft.routes) and ft.yields
 
 
@@ -62,9 +70,8 @@ def test_lane_changes_never_cross_a_solid_line(task) -> None:
 
     from pipeline.sim.routes import vehicle_rules
 
-    lmap = load_scenario_map(MAPS, task.scenario)
+    lmap, net = _network(task.scenario)
     graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
-    net = build_network(lmap, task.scenario)
     for r in net.routes:
         for a_id, b_id in zip(r.lanelets[:-1], r.lanelets[1:]):
             a, b = lmap.laneletLayer[a_id], lmap.laneletLayer[b_id]

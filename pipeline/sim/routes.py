@@ -239,7 +239,7 @@ def smooth_line(xy: np.ndarray, wavelength: float) -> np.ndarray:
         return xy.copy()
     fit = np.column_stack([np.interp(knots, cum, xy[:, k]) for k in range(2)])
     lam = (wavelength / (2.0 * np.pi)) ** 4 / SMOOTH_FIT_STEP
-    return np.column_stack([make_smoothing_spline(knots, fit[:, k], lam=lam)(cum) for k in range(2)])
+    return make_smoothing_spline(knots, fit, lam=lam)(cum)  # x and y in one fit (one banded solve, two columns)
 
 
 def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet]) -> np.ndarray:
@@ -267,23 +267,16 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     return _moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
 
 
-def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0) -> np.ndarray:
-    """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter, then averaging, over +-``half_width`` m, so
-    that an offset bounded by it changes smoothly and never exceeds the raw room nearby."""
+def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1) -> np.ndarray:
+    """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter over +-``half_width`` m, then ``passes``
+    moving averages over +-``half_width / passes`` m (several passes: close to a Gaussian, so that the slope and
+    the curvature stay continuous too), so that an offset bounded by it changes smoothly and never exceeds the raw
+    room nearby."""
     half = int(round(half_width / DS))
     padded = np.pad(room, half, mode="edge")
-    return _moving_average(np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1), half)
-
-
-def _lateral_room_smooth(room: np.ndarray) -> np.ndarray:
-    """``room`` (per ``DS`` sample) shrunk with a minimum filter over +-18 m, then averaged three times over +-6 m
-    (close to a Gaussian; never above the raw room), so that the room's slope and curvature (a driver's lateral
-    speed and yaw) are continuous even where the nearest bound jumps from one line to another."""
-    half = int(round(18.0 / DS))
-    padded = np.pad(room, half, mode="edge")
     low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
-    for _ in range(3):
-        low = _moving_average(low, half // 3)
+    for _ in range(passes):
+        low = _moving_average(low, half // passes)
     return low
 
 
@@ -308,7 +301,8 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
             d, j = cKDTree(pts).query(line)
             on_side = sign * ((pts[j] - line) * normal).sum(axis=1) > 0.0
             dist = np.where(on_side, np.minimum(dist, d), dist)
-        out.append(_lateral_room_smooth(dist))
+        # +-18 m, three passes: a driver's lateral speed and yaw stay continuous where the nearest bound jumps
+        out.append(_shrink_smoothly(dist, 18.0, passes=3))
     return out[0], out[1]
 
 

@@ -50,8 +50,6 @@ class RouteTables:
         # Per route: the largest lateral offset (m) a car's centre may take from the driving line, per sample.
         reach = [np.maximum(np.abs(r.cut), np.maximum(r.room_left, r.room_right) - 0.5 * cfg.width[0] - LATERAL_CLEARANCE)
                  for r in routes]
-        if __import__("os").environ.get("LAT") == "0":
-            reach = [np.abs(r.cut) for r in routes]
         self.env = np.concatenate([speed_cap(r, cfg.max_lateral_accel, cfg.comfortable_decel) for r in routes])
         self.limit = np.concatenate([r.speed_limit for r in routes])
         nstop = max([len(r.stop_s) for r in routes] + [1])

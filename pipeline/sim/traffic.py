@@ -116,9 +116,11 @@ def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np
     return ii, jj
 
 
-def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
-            c: VehicleGroup) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Leader of each follower in ``f`` among the candidates ``c`` (same world only).
+def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c: VehicleGroup,
+            pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                         np.ndarray]:
+    """Leader of each follower in ``f`` among the candidates ``c`` (same world only; ``pairs``: their
+    :func:`_same_world_pairs`, when the caller has them).
 
     Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
     leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
@@ -131,7 +133,7 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup,
     gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
     lead_of = np.full(n, -1, dtype=np.int64)
     if n and len(c.s):
-        ii, jj = _same_world_pairs(f.w, c.w, n_worlds)
+        ii, jj = pairs if pairs is not None else _same_world_pairs(f.w, c.w, n_worlds)
         ra, rb = f.r[ii], c.r[jj]
         sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
         # Cheap bounds over the pair's runs first: most pairs cannot interact.
@@ -233,24 +235,24 @@ def leader_cycle_breakers(lead: np.ndarray, vid: np.ndarray) -> np.ndarray:
     return on_cycle & (vid == low)
 
 
-def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
-                    ignored: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
+                    pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
     world ascending), the bumper gap (m, +inf: none) and speed along its heading (m/s) of a car of its world whose
     footprint, grown by :data:`WATCH_MARGIN`, would touch its own within :data:`WATCH_HORIZON` s at constant
     velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
     other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
     catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
-    ``ignored`` are nobody's obstacle here."""
+    ``ignored`` are nobody's obstacle here. ``pairs``: the vehicles' :func:`_same_world_pairs`, when the caller has
+    them."""
     n = len(vid)
     gap, v_seen = np.full(n, np.inf), np.zeros(n)
     if n < 2:
         return gap, v_seen
-    ii, jj = _same_world_pairs(snap["world"], snap["world"], n_worlds)
+    ii, jj = pairs if pairs is not None else _same_world_pairs(snap["world"], snap["world"], n_worlds)
     p = np.column_stack([snap["x"], snap["y"]])
     vel = np.column_stack([snap["vx"], snap["vy"]])
-    reach = WATCH_RANGE
-    near = (ii != jj) & (np.abs(p[ii] - p[jj]).max(axis=1) < reach)
+    near = (ii != jj) & (np.abs(p[ii] - p[jj]).max(axis=1) < WATCH_RANGE)
     if ignored is not None:
         near &= ~ignored[jj]
     ii, jj = ii[near], jj[near]
@@ -287,7 +289,7 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
 
 
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
-                   gap: np.ndarray, v_l: np.ndarray) -> np.ndarray:
+                   gap: np.ndarray, v_l: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Distance (m) from each active vehicle's front bumper to the stop point of its next
     conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
     bumper gap (m) and speed (m/s) of its leader.
@@ -311,7 +313,8 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place.
 
     A queued car (exit blocked) waits before the cluster, never inside it, so queues never
-    reach into an intersection and cannot close a cycle through it.
+    reach into an intersection and cannot close a cycle through it. ``pairs``: the group's
+    :func:`_same_world_pairs`, when the caller has them.
     """
     t, cfg = tab, cfg
     n = len(g.s)
@@ -330,7 +333,7 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
     ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
     box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
-    ii, jj = _same_world_pairs(g.w, g.w, n_worlds)
+    ii, jj = pairs if pairs is not None else _same_world_pairs(g.w, g.w, n_worlds)
     keep = np.flatnonzero(t.has_zone[g.r[ii], g.r[jj]] & (ii != jj) & claimant[ii])
     ii, jj = ii[keep], jj[keep]
     ra, rb = g.r[ii], g.r[jj]
@@ -413,6 +416,9 @@ class TrafficSim:
         self.deck_pos = np.zeros((self.n_worlds, len(entries)), dtype=np.int64)
         self.veh = Vehicles.empty(self.n_worlds * self.cap)
         self.n_spawned = 0  # vehicle ids are unique over all worlds, increasing with spawn time
+        #: :meth:`snapshot` of every active vehicle in the current state, once taken (None: not yet, or stale); the
+        #: next step's footprint watch reuses the frame that the output took
+        self._snapshot: dict[str, np.ndarray] | None = None
 
     def _active_group(self) -> tuple[np.ndarray, VehicleGroup]:
         idx = np.flatnonzero(self.veh.active)
@@ -446,16 +452,19 @@ class TrafficSim:
         """Advance all vehicles by ``DT``, remove those past their exit, admit arrivals."""
         cfg, t = self.cfg, self.tab
         idx, grp = self._active_group()
+        snap = self.snapshot() if len(idx) else None
+        self._snapshot = None  # the state changes below
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
-            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp)
+            pairs = _same_world_pairs(grp.w, grp.w, self.n_worlds)  # all three rules below look at them
+            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp, pairs)
             # A closed chain of leaders (each projected just ahead of the next at merges) would stand for ever:
             # its oldest car drives on without its leader (the footprint watch below still stops it short of a car).
             free = leader_cycle_breakers(lead, self.veh.vid[idx])
             gap, v_l, lead = np.where(free, np.inf, gap), np.where(free, 0.0, v_l), np.where(free, -1, lead)
             a_l = np.where(lead >= 0, self.veh.acc[idx[np.maximum(lead, 0)]], 0.0)
             self._latch_arrivals(idx)
-            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l)
+            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs)
             yielding = zone_wait < gap
             gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
             a_l = np.where(yielding, 0.0, a_l)
@@ -464,7 +473,7 @@ class TrafficSim:
             # A car standing at a wait point is left to the grant that stops it there (yielding to it from inside a
             # cluster could hold both for ever).
             parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
-            seen_gap, seen_v = footprint_watch(self.snapshot(idx), self.veh.vid[idx], self.n_worlds, parked)
+            seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs)
             seen = seen_gap < gap
             gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
             yielding = yielding | seen
@@ -551,7 +560,9 @@ class TrafficSim:
         ok = ~((gap < s0 + v * T) | (gap < s0))
         # The newcomer as a leader: it must not appear closer than s0 + v T ahead of anyone
         # (e.g. as a virtual leader projected onto a route it merges into).
-        sub = np.flatnonzero(np.isin(act.w, wd))
+        arriving = np.zeros(self.n_worlds, dtype=bool)
+        arriving[wd] = True
+        sub = np.flatnonzero(arriving[act.w])
         if len(sub):
             fol = idx[sub]
             g_back, *_ = leaders(self.tab, self.cfg, self.n_worlds, 
@@ -582,7 +593,7 @@ class TrafficSim:
         self.veh.lat_k[slot] = 2.0 * np.pi / rng.uniform(40.0, 160.0, (m, 2))
         self.veh.lat_ph[slot] = rng.uniform(0.0, 2.0 * np.pi, (m, 2))
         self.veh.cut_share[slot] = rng.uniform(0.0, 1.0, m)
-        self.veh.lane_pref[slot] = rng.uniform(-1.0, 1.0, m) * float(__import__('os').environ.get('LAT', 1))
+        self.veh.lane_pref[slot] = rng.uniform(-1.0, 1.0, m)
 
     def _spawn_blocked(self, wd: np.ndarray, route: np.ndarray, length: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Per newcomer (world ``wd``, route, length m, speed m/s): whether it must not appear yet.
@@ -610,9 +621,16 @@ class TrafficSim:
     # ---------------------------------------------------------------- output
     def snapshot(self, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Active vehicles now (or the slots ``idx``, ascending): world, id, route (index into the network's
-        routes), x, y (m), vx, vy (m/s), psi (rad), length, width (m)."""
+        routes), x, y (m), vx, vy (m/s), psi (rad), length, width (m). Every active vehicle's is computed once per
+        state (read-only: the next step reads it too)."""
+        if idx is None:
+            if self._snapshot is None:
+                self._snapshot = self._frame(np.flatnonzero(self.veh.active))
+            return self._snapshot
+        return self._frame(idx)
+
+    def _frame(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         t = self.tab
-        idx = np.flatnonzero(self.veh.active) if idx is None else idx
         r, s, v = self.veh.route[idx], self.veh.s[idx], self.veh.v[idx]
         fi, fw = t.index(r, s)
         px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
