@@ -235,6 +235,17 @@ def leader_cycle_breakers(lead: np.ndarray, vid: np.ndarray) -> np.ndarray:
     return on_cycle & (vid == low)
 
 
+def chain_heads(lead: np.ndarray) -> np.ndarray:
+    """Per vehicle: the index of the first car of its chain of leaders (itself when it has none), for a
+    follower -> leader map ``lead`` without cycles (-1: no leader; :func:`leader_cycle_breakers` removes them).
+    Pointer doubling: ``ceil(log2(n)) + 1`` rounds reach the head of any chain."""
+    n = len(lead)
+    head = np.where(lead >= 0, lead, np.arange(n))
+    for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
+        head = head[head]
+    return head
+
+
 def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
                     pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
@@ -289,7 +300,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
 
 
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
-                   gap: np.ndarray, v_l: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                   gap: np.ndarray, v_l: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None,
+                   head: np.ndarray | None = None) -> np.ndarray:
     """Distance (m) from each active vehicle's front bumper to the stop point of its next
     conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
     bumper gap (m) and speed (m/s) of its leader.
@@ -305,12 +317,17 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
       room (its leader is faster than :data:`BOX_LEADER_SPEED` or leaves room for the car
       beyond the cluster), (3) at zones where the map gives the other route the right of way
       (``right_of_way`` elements, else the roundabout ring), no priority vehicle that is ready
-      to go (not queued behind a slow leader) would reach the zone within ``accept_gap`` s, and
+      to go (not queued behind a slow leader, not standing at its own wait point) would reach the
+      zone within ``accept_gap`` s, and
       (4) no claimant of a conflicting zone that precedes it is granted. Precedence among
       claimants is first to arrive (latched by :meth:`_latch_arrivals`), ties to the smaller
       vehicle id: a strict total order, so the greedy grant in that order is well defined and
       the first claimant of every conflict group whose exit has room always goes;
-    * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place.
+    * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place;
+    * a holder queued behind the claimant (``head``, :func:`chain_heads` of the leaders: its chain of leaders
+      begins with the claimant) cannot clear the zone before the claimant moves, so it does not hold the claimant
+      back: waiting for it would close a cycle (on a long zone of two converged lines, a queue that leaves one
+      cluster and backs up to the next). The footprint watch still keeps the two apart.
 
     A queued car (exit blocked) waits before the cluster, never inside it, so queues never
     reach into an intersection and cannot close a cycle through it. ``pairs``: the group's
@@ -330,6 +347,8 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
     claimant = has & ~committed & (to_stop < APPROACH_DIST)
     queued = (gap < veh.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
+    # Standing at the stop point of its own cluster (last step's wait): not about to reach anything.
+    stalled = np.isfinite(g.zone_stop) & (g.v < CONFLICT_MIN_SPEED)
     room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
     ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
     box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
@@ -348,8 +367,10 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
             continue
         b0, b1, eb, prio = z["b0"][ra, rb], z["b1"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
         holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
+        if head is not None:
+            holds &= head[jj] != ii
         eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
-        priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj]
+        priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj] & ~stalled[jj]
         blocked |= holds | priority
         contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
     free = claimant & box_ok
@@ -464,7 +485,8 @@ class TrafficSim:
             gap, v_l, lead = np.where(free, np.inf, gap), np.where(free, 0.0, v_l), np.where(free, -1, lead)
             a_l = np.where(lead >= 0, self.veh.acc[idx[np.maximum(lead, 0)]], 0.0)
             self._latch_arrivals(idx)
-            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs)
+            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs,
+                                       chain_heads(lead))
             yielding = zone_wait < gap
             gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
             a_l = np.where(yielding, 0.0, a_l)
