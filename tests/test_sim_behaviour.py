@@ -1,5 +1,6 @@
 """The simulator's driver model, piece by piece: the enhanced IDM, the footprint watch, the route deck, the route
-counter, conflict zones on a second pass of a route, and the lateral room of a driver's own line."""
+counter, conflict zones on a second pass of a route, the lateral room of a driver's own line, and the grant rules
+that keep long runs out of gridlock."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -14,7 +15,8 @@ from pipeline.sim.config import DT, SimConfig, split_rng
 from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet_paths, lateral_room, vehicle_rules
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.sim.tables import route_tables
-from pipeline.sim.traffic import TrafficSim, enhanced_idm, footprint_watch, idm_acceleration
+from pipeline.params import load_params
+from pipeline.sim.traffic import TrafficSim, chain_heads, enhanced_idm, footprint_watch, idm_acceleration
 
 MAPS = "data/maps"
 B = 2.0  # comfortable deceleration (m/s^2)
@@ -141,3 +143,45 @@ def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
     left, right = lateral_room(net.routes[0].xy, net.routes[0].heading, paths[net.routes[0].entry, net.routes[0].exit], graph)
     np.testing.assert_array_equal(left, net.routes[0].room_left)
     np.testing.assert_array_equal(right, net.routes[0].room_right)
+
+
+def test_chain_heads_finds_the_first_car_of_every_queue() -> None:
+    """Random forests of leader chains (each car's leader has a smaller index, or none): every car's head is the
+    car reached by following leaders until one has none."""
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 17, 200):
+        for _ in range(20):
+            lead = np.array([rng.integers(-1, k) if k else -1 for k in range(n)])
+            perm = rng.permutation(n)  # any slot order
+            inv = np.argsort(perm)
+            shuffled = np.where(lead[perm] >= 0, inv[np.maximum(lead[perm], 0)], -1)
+            expect = np.empty(n, dtype=np.int64)
+            for k in range(n):
+                h = k
+                while shuffled[h] >= 0:
+                    h = shuffled[h]
+                expect[k] = h
+            np.testing.assert_array_equal(chain_heads(shuffled), expect)
+
+
+@pytest.mark.slow
+def test_gl_long_run_does_not_lock_where_it_did() -> None:
+    """GL at params.yaml's demand, two worlds, seed 0, ten minutes: each 120-s window keeps most cars moving in both
+    worlds. Before the two grant rules (a holder queued behind the claimant does not hold it back; a priority car
+    standing at its own wait point is not about to come) world 1 stood still (98 % standing in 480-600 s): a queue
+    from one cluster that backed up to the next, whose first car waited for a car of that very queue."""
+    section = load_params("params.yaml")["simulate"]
+    cfg = SimConfig.from_params(section, "params.yaml", "GL")
+    net = build_network(load_scenario_map(MAPS, "DR_USA_Intersection_GL"), "DR_USA_Intersection_GL")
+    sim = TrafficSim(net, cfg, np.random.default_rng(0), 2, route_tables(net, cfg))
+    window = int(round(120.0 / DT))
+    standing, present = np.zeros(2), np.zeros(2)
+    for k in range(5 * window):
+        sim.step()
+        slots = np.flatnonzero(sim.veh.active)
+        np.add.at(present, slots // sim.cap, 1.0)
+        np.add.at(standing, slots // sim.cap, sim.veh.v[slots] < 0.1)
+        if (k + 1) % window == 0:
+            share = standing / np.maximum(present, 1.0)
+            assert (share < 0.9).all(), f"window ending at {sim.time:.0f} s: standing share per world {share}"
+            standing[:], present[:] = 0.0, 0.0
