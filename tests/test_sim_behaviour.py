@@ -16,7 +16,7 @@ from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.sim.tables import route_tables
 from pipeline.params import load_params
-from pipeline.sim.traffic import TrafficSim, chain_heads, enhanced_idm, footprint_watch, idm_acceleration
+from pipeline.sim.traffic import TrafficSim, enhanced_idm, footprint_watch, idm_acceleration, on_leader_chain
 
 MAPS = "data/maps"
 B = 2.0  # comfortable deceleration (m/s^2)
@@ -145,31 +145,34 @@ def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
     np.testing.assert_array_equal(right, net.routes[0].room_right)
 
 
-def test_chain_heads_finds_the_first_car_of_every_queue() -> None:
-    """Random forests of leader chains (each car's leader has a smaller index, or none): every car's head is the
-    car reached by following leaders until one has none."""
+def test_on_leader_chain_is_whether_one_car_is_queued_behind_the_other() -> None:
+    """Random forests of leader chains (each car's leader has a smaller index, or none, then the slots shuffled):
+    a pair (a, b) is on the chain exactly when following b's leaders reaches a."""
     rng = np.random.default_rng(0)
     for n in (1, 2, 3, 17, 200):
         for _ in range(20):
             lead = np.array([rng.integers(-1, k) if k else -1 for k in range(n)])
             perm = rng.permutation(n)  # any slot order
             inv = np.argsort(perm)
-            shuffled = np.where(lead[perm] >= 0, inv[np.maximum(lead[perm], 0)], -1)
-            expect = np.empty(n, dtype=np.int64)
-            for k in range(n):
-                h = k
-                while shuffled[h] >= 0:
-                    h = shuffled[h]
-                expect[k] = h
-            np.testing.assert_array_equal(chain_heads(shuffled), expect)
+            lead = np.where(lead[perm] >= 0, inv[np.maximum(lead[perm], 0)], -1)
+            a, b = rng.integers(0, n, 300), rng.integers(0, n, 300)
+            expect = []
+            for x, y in zip(a, b):
+                chain = []
+                while lead[y] >= 0:
+                    y = lead[y]
+                    chain.append(y)
+                expect.append(x in chain)
+            np.testing.assert_array_equal(on_leader_chain(lead, a, b), np.array(expect))
 
 
 @pytest.mark.slow
 def test_gl_long_run_does_not_lock_where_it_did() -> None:
     """GL at params.yaml's demand, two worlds, seed 0, ten minutes: each 120-s window keeps most cars moving in both
-    worlds. Before the two grant rules (a holder queued behind the claimant does not hold it back; a priority car
-    standing at its own wait point is not about to come) world 1 stood still (98 % standing in 480-600 s): a queue
-    from one cluster that backed up to the next, whose first car waited for a car of that very queue."""
+    worlds. Before the rules that break waits in a circle (a holder queued behind the claimant does not hold it
+    back; a priority car standing at its own wait point is not about to come; the footprint watch does not yield to
+    a car queued behind) world 1 stood still (98 % standing in 480-600 s): a queue from one cluster that backed up
+    to the next, whose first car waited for a car of that very queue."""
     section = load_params("params.yaml")["simulate"]
     cfg = SimConfig.from_params(section, "params.yaml", "GL")
     net = build_network(load_scenario_map(MAPS, "DR_USA_Intersection_GL"), "DR_USA_Intersection_GL")
