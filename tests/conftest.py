@@ -69,9 +69,9 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
 #: repository (a sequential ``dvc repro``, 1.5-2.5 min) while the other workers run the unit tests, then runs the
-#: sweep. The other module on that repository comes last: by then it is built, and no worker waits for it.
+#: sweep. The other modules on that repository come last: by then it is built, and no worker waits for it.
 FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
-LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py",)
+LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_plugin_e2e.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -1,38 +1,17 @@
 """End to end: the whole `dvc repro` (simulate -> preprocess -> reference, train runs -> aggregate) on tiny
-params in a temporary git repository; then one method's setting changes and only its runs rerun."""
+params in a temporary git repository; then one method's setting changes and only its runs rerun. (A method of
+another package: tests/test_plugin_e2e.py, on its own copy, so that a second worker runs it.)"""
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
-
-
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _run(cmd: list[str], cwd: Path, ok: bool = True, pythonpath: Path | None = None) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    env.pop("PYTHONPATH", None)
-    if pythonpath is not None:
-        env["PYTHONPATH"] = str(pythonpath)
-    env["COLUMNS"] = "200"  # rich's tables at full width
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
-    if ok:
-        assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
-    return proc
-
-
-def _stages_run(output: str) -> set[str]:
-    return set(re.findall(r"Running stage '([^']+)'", output))
-
+from tiny_pipeline import run_e2e as _run
+from tiny_pipeline import stages_run as _stages_run
 
 pytestmark = pytest.mark.slow
 
@@ -98,30 +77,3 @@ def test_changing_one_method_reruns_only_its_runs_and_diff_shows_it(repo: Path) 
     assert tables.startswith("table,method,column,mean,std,n,best,significant")
     noop = _run(["dvc", "repro"], repo).stdout
     assert not _stages_run(noop), noop
-
-
-def test_a_method_of_another_package_joins_through_its_entry_point(repo: Path, tmp_path: Path) -> None:
-    """README, "Add your own method": examples/fifo_er installed as a package (here into a folder on PYTHONPATH)
-    registers itself; listed in params.yaml, its runs are new stages and its row is in the tables."""
-    shutil.copytree(ROOT / "examples" / "fifo_er", tmp_path / "fifo_er")
-    site = tmp_path / "site"
-    _run([sys.executable, "-m", "pip", "install", "-q", "--no-build-isolation", "--no-deps", "--target", str(site),
-          str(tmp_path / "fifo_er")], repo)
-    listed = _run(["h2c-report", "methods"], repo, pythonpath=site).stdout
-    assert "fifo_er" in listed and "ER (FIFO memory)" in listed
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    params["methods"]["fifo_er"] = {"replay_batch": 4}
-    params["sweep"]["extra_methods"] = [*params["sweep"]["extra_methods"], "fifo_er"]
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    status = _run(["dvc", "status"], repo, pythonpath=site).stdout
-    assert set(re.findall(r"^(\S+):$", status, flags=re.M)) == {"train-extra@fifo_er-0", "train-extra@fifo_er-1",
-                                                                  "aggregate"}, status
-    third = _run(["dvc", "repro"], repo, pythonpath=site)
-    assert _stages_run(third.stdout) == {"train-extra@fifo_er-0", "train-extra@fifo_er-1", "aggregate"}, third.stdout
-    tables = _run(["h2c-report", "tables", "-g", "IV", "-m", "fde", "-f", "markdown"], repo).stdout
-    assert "| ER (FIFO memory) |" in tables  # the label comes from reports/sweep.json: no plug-in needed to read it
-    # without the package the method is unknown, and the stage says so in one line
-    missing = _run(["python", "-m", "pipeline.stages.train", "--method", "fifo_er", "--seed", "0", "--buffer-size", "8"],
-                   repo, ok=False)
-    assert missing.returncode == 1 and "unknown method 'fifo_er'" in missing.stdout + missing.stderr
-

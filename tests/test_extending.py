@@ -1,6 +1,6 @@
 """Extending the toolkit in one place each: a metric declared once reaches the runs, reports/metrics.json and
 `h2c-report tables`; a method of another package joins through its entry point (the full `dvc repro` path:
-tests/test_experiment_e2e.py); a task stream other than the paper's."""
+tests/test_plugin_e2e.py); a task stream other than the paper's."""
 from __future__ import annotations
 
 import dataclasses

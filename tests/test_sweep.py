@@ -59,7 +59,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def template(tiny_template: Path) -> Path:
-    """The session's tiny repository, nothing run yet (conftest.py; shared with tests/test_experiment_e2e.py)."""
+    """The session's tiny repository, nothing run yet (conftest.py; shared with the end-to-end modules)."""
     return tiny_template
 
 

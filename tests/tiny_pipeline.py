@@ -1,9 +1,12 @@
 """The pipeline on tiny params in a temporary git + DVC repository: shared by the end-to-end tests
-(tests/test_experiment_e2e.py, tests/test_sweep.py) and benchmarks/bench_sweep.py --tiny."""
+(tests/test_experiment_e2e.py, tests/test_plugin_e2e.py, tests/test_sweep.py) and benchmarks/bench_sweep.py --tiny."""
 from __future__ import annotations
 
+import os
+import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -73,3 +76,22 @@ def make_tiny_repo(repo: Path) -> Path:
                 ["dvc", "config", "core.analytics", "false"]):
         subprocess.run(cmd, cwd=repo, check=True, capture_output=True)
     return repo
+
+
+def run_e2e(cmd: list[str], cwd: Path, ok: bool = True, pythonpath: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """``cmd`` in ``cwd`` with this interpreter's scripts first on PATH, only ``pythonpath`` on PYTHONPATH and
+    rich's tables at full width; with ``ok``, a failure shows its output."""
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("PYTHONPATH", None)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    env["COLUMNS"] = "200"  # rich's tables at full width
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
+    if ok:
+        assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+def stages_run(output: str) -> set[str]:
+    """The stages a ``dvc repro`` output says it ran."""
+    return set(re.findall(r"Running stage '([^']+)'", output))

@@ -269,8 +269,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     vehicle's leader index, -1: none; :func:`on_leader_chain`): the route tables put it behind them, and yielding
     to it would close a cycle (two lines that converge before a shared exit, the follower's footprint projected
     ahead of its leader's). Cars flagged in ``freed`` (the oldest car of a leader cycle, which drives on without its
-    leader: :func:`leader_cycle_breakers`) watch every car, their old leader included. ``pairs``: the vehicles' :func:`_same_world_pairs`, when the caller has
-    them."""
+    leader: :func:`leader_cycle_breakers`) watch every car, their old leader included. ``pairs``: the vehicles'
+    :func:`_same_world_pairs`, when the caller has them."""
     n = len(vid)
     gap, v_seen = np.full(n, np.inf), np.zeros(n)
     if n < 2:
