@@ -66,10 +66,9 @@ class RouteTables:
         self.has_zone = np.isfinite(zone["a0"]).any(axis=2)
         #: [R, R] first cluster entry (m) on route b (column) of its zones with route a (row)
         self.zone_first_b = zone["eb"].min(axis=2)
-        # Per run k: [K] lists of [R, R] arrays (contiguous, for cheap gathers).
+        # Per run k: [K, R, R] arrays (run first, contiguous: one gather [:, ra, rb] serves every run).
         self.off, self.b0, self.b1, self.prio = (
-            [np.ascontiguousarray(pair[name][:, :, k]) for k in range(pair["b0"].shape[2])]
-            for name in ("off", "b0", "b1", "prio")
+            np.ascontiguousarray(np.moveaxis(pair[name], 2, 0)) for name in ("off", "b0", "b1", "prio")
         )
         # Per route pair, over its runs: bounds used to discard pairs that cannot interact.
         valid = np.isfinite(pair["b0"])

@@ -144,39 +144,38 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         keep = np.flatnonzero(lead | yld)
         ii, jj, ra, rb, sj, si, hj = ii[keep], jj[keep], ra[keep], rb[keep], sj[keep], si[keep], hj[keep]
         vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
-        d_all, d_hard, d_wait = (np.full(len(ii), np.inf) for _ in range(3))
         zfb = t.zone_first_b[ra, rb]
         c_stop = c.zone_stop[jj]
-        for off_k, b0_k, b1_k, prio_k in zip(t.off, t.b0, t.b1, t.prio):
-            off, b0, b1, prio = off_k[ra, rb], b0_k[ra, rb], b1_k[ra, rb], prio_k[ra, rb]
-            ahead = sj + off - si
-            a0 = b0 + off
-            on_run = sj >= b0
-            # Virtual leaders: a vehicle about to reach the shared run is projected onto the
-            # follower's route by its distance to the run while both are within merge_zone of
-            # it. A priority follower ignores a yielding vehicle only while that one waits.
-            near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
-            near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
-            # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
-            # one not yet at that zone's cluster is not a virtual leader.
-            near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
-            ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
-            # A virtual leader's gap is relaxed by a share of its distance to the run beyond MERGE_RELAX_FREE m, so
-            # the follower drops back over the whole approach (gently) rather than at the run, and is in order
-            # before the two lines come close.
-            relaxed = ahead + MERGE_RELAX * np.maximum(b0 - sj - MERGE_RELAX_FREE, 0.0)
-            d_all = np.minimum(d_all, np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf))
-            # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
-            real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
-            d_hard = np.minimum(d_hard, np.where(ok & real, ahead - hi - hj, np.inf))
-            # Yielding: wait before the run while a priority vehicle will reach it within
-            # accept_gap or is entering it; one that can no longer stop before the run with
-            # max_decel goes on.
-            eta = (b0 - sj) / np.maximum(vj, 1.0)
-            wait_gap = a0 - si - hi - 1.0
-            conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
-            conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
-            d_wait = np.minimum(d_wait, np.where(conflict, wait_gap, np.inf))
+        # Every run of the pair at once: [K, pairs] arrays, the vehicles' values broadcast over the runs.
+        off, b0, b1, prio = t.off[:, ra, rb], t.b0[:, ra, rb], t.b1[:, ra, rb], t.prio[:, ra, rb]
+        ahead = sj + off - si
+        a0 = b0 + off
+        on_run = sj >= b0
+        # Virtual leaders: a vehicle about to reach the shared run is projected onto the
+        # follower's route by its distance to the run while both are within merge_zone of
+        # it. A priority follower ignores a yielding vehicle only while that one waits.
+        near = (sj >= b0 - cfg.merge_zone) & ((prio <= 0) | (~wj & ((vj >= 1.0) | (sj + hj >= b0 - cfg.hard_zone))))
+        near &= ~(c_stop <= b0) & (si >= a0 - cfg.merge_zone)
+        # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
+        # one not yet at that zone's cluster is not a virtual leader.
+        near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
+        ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
+        # A virtual leader's gap is relaxed by a share of its distance to the run beyond MERGE_RELAX_FREE m, so
+        # the follower drops back over the whole approach (gently) rather than at the run, and is in order
+        # before the two lines come close.
+        relaxed = ahead + MERGE_RELAX * np.maximum(b0 - sj - MERGE_RELAX_FREE, 0.0)
+        d_all = np.min(np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf), axis=0, initial=np.inf)
+        # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
+        real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
+        d_hard = np.min(np.where(ok & real, ahead - hi - hj, np.inf), axis=0, initial=np.inf)
+        # Yielding: wait before the run while a priority vehicle will reach it within
+        # accept_gap or is entering it; one that can no longer stop before the run with
+        # max_decel goes on.
+        eta = (b0 - sj) / np.maximum(vj, 1.0)
+        wait_gap = a0 - si - hi - 1.0
+        conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
+        conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
+        d_wait = np.min(np.where(conflict, wait_gap, np.inf), axis=0, initial=np.inf)
         if f is c:
             # Mutual leaders (two vehicles side by side, each projected just ahead of the other
             # through different runs): only the one behind in the map follows, judged by the
