@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 from pathlib import Path
 
 import pytest
 import yaml
+from tiny_pipeline import committed_copy
 from tiny_pipeline import run_e2e as _run
 from tiny_pipeline import stages_run as _stages_run
 
@@ -19,11 +19,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def repo(tiny_sequential: Path) -> Path:
     """A copy of the session's tiny repository after its first `dvc repro`, committed (the tests change it)."""
-    repo = tiny_sequential.parent / "experiment"
-    shutil.copytree(tiny_sequential, repo, symlinks=True)
-    _run(["git", "add", "-A"], repo)
-    _run(["git", "commit", "-qm", "first"], repo)
-    return repo
+    return committed_copy(tiny_sequential, "experiment")
 
 
 def test_repro_makes_every_report(repo: Path) -> None:

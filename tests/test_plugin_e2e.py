@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from tiny_pipeline import committed_copy
 from tiny_pipeline import run_e2e as _run
 from tiny_pipeline import stages_run as _stages_run
 
@@ -21,11 +22,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def repo(tiny_sequential: Path) -> Path:
     """A copy of the session's tiny repository after its first `dvc repro`, committed (the test changes it)."""
-    repo = tiny_sequential.parent / "plugin"
-    shutil.copytree(tiny_sequential, repo, symlinks=True)
-    _run(["git", "add", "-A"], repo)
-    _run(["git", "commit", "-qm", "first"], repo)
-    return repo
+    return committed_copy(tiny_sequential, "plugin")
 
 
 def test_a_method_of_another_package_joins_through_its_entry_point(repo: Path, tmp_path: Path) -> None:

@@ -95,3 +95,13 @@ def run_e2e(cmd: list[str], cwd: Path, ok: bool = True, pythonpath: Path | None 
 def stages_run(output: str) -> set[str]:
     """The stages a ``dvc repro`` output says it ran."""
     return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+def committed_copy(repo: Path, name: str) -> Path:
+    """A copy of ``repo`` beside it named ``name`` (symlinks kept), everything in it committed: an end-to-end
+    module's own repository, which its tests change."""
+    copy = repo.parent / name
+    shutil.copytree(repo, copy, symlinks=True)
+    run_e2e(["git", "add", "-A"], copy)
+    run_e2e(["git", "commit", "-qm", "first"], copy)
+    return copy
