@@ -16,7 +16,8 @@ from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.sim.tables import route_tables
 from pipeline.params import load_params
-from pipeline.sim.traffic import TrafficSim, enhanced_idm, footprint_watch, idm_acceleration, on_leader_chain
+from pipeline.sim.traffic import (TrafficSim, enhanced_idm, footprint_watch, idm_acceleration, leader_cycle_breakers,
+                                   on_leader_chain)
 
 MAPS = "data/maps"
 B = 2.0  # comfortable deceleration (m/s^2)
@@ -188,3 +189,65 @@ def test_gl_long_run_does_not_lock_where_it_did() -> None:
             share = standing / np.maximum(present, 1.0)
             assert (share < 0.9).all(), f"window ending at {sim.time:.0f} s: standing share per world {share}"
             standing[:], present[:] = 0.0, 0.0
+
+
+def _cycles_naive(lead: np.ndarray) -> list[set[int]]:
+    cycles, seen = [], set()
+    for start in range(len(lead)):
+        path, i = [], start
+        while i >= 0 and i not in path and i not in seen:
+            path.append(i)
+            i = int(lead[i])
+        if i >= 0 and i in path:
+            cycles.append(set(path[path.index(i):]))
+        seen.update(path)
+    return cycles
+
+
+def test_leader_cycle_breakers_frees_exactly_the_oldest_car_of_each_cycle() -> None:
+    """On random follower -> leader maps (forests hanging off cycles, and no-leader cars): one car per cycle is
+    freed, the one with the smallest vid, and no car off a cycle."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n = int(rng.integers(1, 40))
+        lead = np.where(rng.random(n) < 0.2, -1, rng.integers(0, n, n))
+        lead[lead == np.arange(n)] = -1  # nobody leads itself
+        vid = rng.permutation(10 * n)[:n]
+        want = np.zeros(n, dtype=bool)
+        for cycle in _cycles_naive(lead):
+            want[min(cycle, key=lambda k: vid[k])] = True
+        assert (leader_cycle_breakers(lead, vid) == want).all(), (lead, vid)
+
+
+def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_gap(monkeypatch) -> None:
+    """Two moving cars made each other's leader with no room to the hard no-overlap limit (a leader cycle of
+    projections at a merge): the older one drives on, the other stays put. With the hard limit kept for the freed
+    car too, both stood (GL, seed 3: a world at 96 % standing after 22 min)."""
+    from pipeline.sim import traffic
+
+    scenario = "DR_CHN_Merging_ZS2"
+    cfg = SimConfig.from_params(load_params("params.yaml")["simulate"], "params.yaml", "ZS2")
+    net = build_network(load_scenario_map(MAPS, scenario), scenario)
+    sim = TrafficSim(net, cfg, np.random.default_rng(0), 1, route_tables(net, cfg))
+    while (sim.veh.active & (sim.veh.v > 3.0)).sum() < 2:
+        sim.step()
+    pair = np.flatnonzero(sim.veh.active & (sim.veh.v > 3.0))[:2]
+
+    def cycle_of_two(tab, cfg, n_worlds, f, c, pairs=None):
+        n = len(f.s)
+        lead = np.full(n, -1, dtype=np.int64)
+        if f is not c or n < 2:  # a newcomer's check: nothing ahead
+            return np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.zeros(n, dtype=bool), lead
+        idx = np.flatnonzero(sim.veh.active)
+        a, b = (int(np.flatnonzero(idx == k)[0]) for k in pair)
+        lead[a], lead[b] = b, a
+        hard = np.full(n, np.inf)
+        hard[[a, b]] = 0.0
+        return np.full(n, 8.0), f.v.copy(), hard, np.zeros(n, dtype=bool), lead
+
+    monkeypatch.setattr(traffic, "leaders", cycle_of_two)
+    before = sim.veh.s[pair].copy()
+    sim.step()
+    moved = sim.veh.s[pair] - before
+    oldest = int(np.argmin(sim.veh.vid[pair]))
+    assert moved[oldest] > 0.1 and moved[1 - oldest] == 0.0, (moved, sim.veh.vid[pair])

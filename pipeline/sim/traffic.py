@@ -503,6 +503,7 @@ class TrafficSim:
             # its oldest car drives on without its leader (the footprint watch below still stops it short of a car).
             free = leader_cycle_breakers(lead, self.veh.vid[idx])
             gap, v_l, lead = np.where(free, np.inf, gap), np.where(free, 0.0, v_l), np.where(free, -1, lead)
+            hard_gap = np.where(free, np.inf, hard_gap)  # the projected leader's 0.3 m would hold it as firmly
             a_l = np.where(lead >= 0, self.veh.acc[idx[np.maximum(lead, 0)]], 0.0)
             self._latch_arrivals(idx)
             zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs, lead)
