@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import polars as pl
 import pytest
 from filelock import FileLock
 from tiny_pipeline import make_tiny_repo
@@ -17,6 +18,8 @@ from tiny_pipeline import make_tiny_repo
 #: No DVC analytics from the tests' own repositories (those the tests `dvc init`): each dvc command there would
 #: start a `dvc daemon analytics` process (a second DVC start-up) that tries the network.
 os.environ["DVC_NO_ANALYTICS"] = "1"
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_in(repo: Path, cmd: list[str]) -> subprocess.CompletedProcess[str]:
@@ -55,6 +58,36 @@ def tiny_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _once(tmp_path_factory, "tiny-template", _template)
 
 
+def _default_train(scenario: str, out: Path) -> None:
+    """The default profile's training tracks of ``scenario`` as ``dvc repro`` simulates them (params.yaml's counts,
+    seed and knobs, per-task demand included), to ``out/train.parquet``."""
+    from pipeline.data.maps import load_scenario_map
+    from pipeline.params import load_params
+    from pipeline.sim.config import SimConfig
+    from pipeline.sim.simulate import simulate_scenario
+    from pipeline.tasks import PAPER_STREAM
+
+    params = ROOT / "params.yaml"
+    section = load_params(params)["simulate"]
+    short = PAPER_STREAM.by_scenario(scenario).short
+    cfg = SimConfig.from_params(section, str(params), short)
+    n = section["profiles"]["default"]["train_samples"][short]
+    lmap = load_scenario_map(ROOT / "data" / "maps", scenario)
+    out.mkdir(parents=True)
+    simulate_scenario(lmap, scenario, n, 1, seed=section["seed"], cfg=cfg)["train"].write_parquet(out / "train.parquet")
+
+
+@pytest.fixture(scope="session")
+def default_train_tracks(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], pl.DataFrame]:
+    """``get(scenario)``: the default profile's training tracks of a scenario of the paper's stream, simulated once
+    per test session (the first worker that asks simulates, the others read its Parquet file)."""
+    def get(scenario: str) -> pl.DataFrame:
+        path = _once(tmp_path_factory, f"default-train-{scenario}", lambda out: _default_train(scenario, out))
+        return pl.read_parquet(path / "train.parquet")
+
+    return get
+
+
 @pytest.fixture(scope="session")
 def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Path) -> Path:
     """The template after a plain, sequential ``dvc repro`` (its log in ``first_repro.log``): the reference
@@ -68,15 +101,17 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
 
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
-#: repository (a sequential ``dvc repro``, 1.5-2.5 min) while the other workers run the unit tests, then runs the
-#: sweep. The other modules on that repository come last: by then it is built, and no worker waits for it.
+#: repository (a sequential ``dvc repro``, 2-3 min beside the other workers) while the other workers run the unit
+#: tests, then runs the sweep. The other modules on that repository come last, the longest first: by then it is
+#: built, and no worker waits long for it.
 FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
-LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_plugin_e2e.py")
+LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_sweep_faults.py", "test_plugin_e2e.py",
+                               "test_pipeline_e2e.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     def rank(item: pytest.Item) -> int:
         name = item.path.name
-        return 0 if name in FIRST_FILES else 2 if name in LAST_FILES else 1
+        return 0 if name in FIRST_FILES else 2 + LAST_FILES.index(name) if name in LAST_FILES else 1
 
     items.sort(key=rank)  # stable: the order within each file and among the others is pytest's

@@ -1,4 +1,5 @@
-"""End to end: `dvc repro preprocess` on tiny params in a fresh temporary git repository."""
+"""End to end: the samples that `dvc repro` writes on tiny params in a temporary git repository (the session's
+tiny repository, tests/tiny_pipeline.py), and their lock."""
 from __future__ import annotations
 
 import json
@@ -16,12 +17,12 @@ import yaml
 from pipeline.data.loader import load_samples
 from pipeline.params import params_hash
 from pipeline.data.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
+from pipeline.tasks import PAPER_STREAM
+from tiny_pipeline import TINY_STREAM
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ["DR_USA_Intersection_MA", "DR_CHN_Merging_ZS2"]
-TRAIN_SAMPLES, VAL_CASES = 24, 5
+SCENARIOS = [t.scenario for t in PAPER_STREAM.tasks[:TINY_STREAM]]
 COLUMNS = {
     "scenario", "split", "case_id", "track_id", "origin_x", "origin_y", "origin_psi", "speed_now", "speed_final",
     "heading_now", "heading_final", "agents", "agents_valid", "future", "raster",
@@ -37,26 +38,11 @@ def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    repo = tmp_path_factory.mktemp("repo")
-    for name in ("pipeline", "h2c"):
-        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copy(ROOT / "dvc.yaml", repo / "dvc.yaml")
-    (repo / "data" / "maps").mkdir(parents=True)
-    for scenario in SCENARIOS:
-        shutil.copy(ROOT / "data" / "maps" / f"{scenario}.osm", repo / "data" / "maps")
-    params = yaml.safe_load((ROOT / "params.yaml").read_text())
-    params["stream"] = {s: {**params["stream"][s], "task": i + 1} for i, s in enumerate(SCENARIOS)}
-    params["groups"] = {"I": 1, "II": 2}
-    params["simulate"]["profile"] = "tiny"
-    params["simulate"]["profiles"]["tiny"] = {
-        "train_samples": {"MA": TRAIN_SAMPLES, "ZS2": TRAIN_SAMPLES},
-        "val_cases": {"MA": VAL_CASES, "ZS2": VAL_CASES},
-    }
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    _run(["git", "init", "-q"], repo)
-    _run(["dvc", "init", "-q"], repo)
-    _run(["dvc", "repro", "preprocess"], repo)
+def repo(tiny_sequential: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the session's tiny repository after its sequential ``dvc repro`` (conftest.py): its simulate and
+    preprocess stages wrote the samples checked here."""
+    repo = tmp_path_factory.mktemp("pipeline") / "repo"
+    shutil.copytree(tiny_sequential, repo, symlinks=True)
     return repo
 
 
@@ -75,7 +61,9 @@ def _expected_train_rows(csv: Path, cap: int) -> int:
 def test_repro_writes_samples_per_scenario_and_split(repo: Path) -> None:
     params = yaml.safe_load((repo / "params.yaml").read_text())
     cap = params["preprocess"]["max_targets_per_case"]
+    profile = params["simulate"]["profiles"][params["simulate"]["profile"]]
     for scenario in SCENARIOS:
+        short = params["stream"][scenario]["short"]
         expected_hash = params_hash(stage_params(params["preprocess"], scenario))
         for split in ("train", "val"):
             path = repo / "data" / "samples" / split / f"{scenario}.parquet"
@@ -89,9 +77,9 @@ def test_repro_writes_samples_per_scenario_and_split(repo: Path) -> None:
             csv = repo / "data" / "raw" / "simulated" / split / f"{scenario}_{split}.csv"
             n = pf.metadata.num_rows
             if split == "train":
-                assert n == _expected_train_rows(csv, cap) >= TRAIN_SAMPLES
+                assert n == _expected_train_rows(csv, cap) >= profile["train_samples"][short]
             else:
-                assert n == VAL_CASES == pl.read_csv(csv)["case_id"].n_unique()
+                assert n == profile["val_cases"][short] == pl.read_csv(csv)["case_id"].n_unique()
             table = pq.read_table(path, columns=["scenario", "split"])
             assert set(table["scenario"].to_pylist()) == {scenario}
             assert set(table["split"].to_pylist()) == {split}

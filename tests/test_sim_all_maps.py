@@ -20,16 +20,17 @@ N_TRAIN = 240
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", INTERACTION_SCENARIOS)
-def test_every_shipped_map_simulates_valid_tracks(scenario: str) -> None:
+def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_tracks) -> None:
     """No overlapping footprints (at most 0.1 % of frames), no yaw spikes, no gridlock, and most route lanelets
-    driven after 240 training samples; the paper's scenarios at params.yaml's demand, the others at the
-    simulator's default."""
+    driven. The paper's scenarios on the default profile's training tracks (params.yaml's demand; conftest.py,
+    shared with test_simulate's stricter checks of the same data), the others on 240 training samples at the
+    simulator's default demand."""
     section = load_params("params.yaml")["simulate"]
-    short = next((t.short for t in PAPER_STREAM.tasks if t.scenario == scenario), None)
-    cfg = SimConfig.from_params(section, "params.yaml", short) if short else replace(SimConfig(),
-                                                                                      warmup_s=section["warmup_s"])
     lmap = load_scenario_map(MAPS, scenario)
-    df = simulate_scenario(lmap, scenario, N_TRAIN, 2, seed=0, cfg=cfg)["train"]
+    if scenario in PAPER_STREAM.scenarios:
+        df = default_train_tracks(scenario)
+    else:
+        df = simulate_scenario(lmap, scenario, N_TRAIN, 2, seed=0, cfg=replace(SimConfig(), warmup_s=section["warmup_s"]))["train"]
     assert df.height and df["case_id"].n_unique() >= 10
     assert overlap_share(df) <= 0.001, overlap_share(df)
     assert yaw_rate_stats(df)["yaw_change_p99"] < 8.0

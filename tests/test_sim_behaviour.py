@@ -16,8 +16,8 @@ from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.sim.tables import route_tables
 from pipeline.params import load_params
-from pipeline.sim.traffic import (TrafficSim, enhanced_idm, footprint_watch, idm_acceleration, leader_cycle_breakers,
-                                   on_leader_chain)
+from pipeline.sim.traffic import (LeaderChains, TrafficSim, enhanced_idm, footprint_watch, idm_acceleration,
+                                   leader_cycle_breakers)
 
 MAPS = "data/maps"
 B = 2.0  # comfortable deceleration (m/s^2)
@@ -146,7 +146,7 @@ def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
     np.testing.assert_array_equal(right, net.routes[0].room_right)
 
 
-def test_on_leader_chain_is_whether_one_car_is_queued_behind_the_other() -> None:
+def test_leader_chains_tell_whether_one_car_is_queued_behind_the_other() -> None:
     """Random forests of leader chains (each car's leader has a smaller index, or none, then the slots shuffled):
     a pair (a, b) is on the chain exactly when following b's leaders reaches a."""
     rng = np.random.default_rng(0)
@@ -164,7 +164,7 @@ def test_on_leader_chain_is_whether_one_car_is_queued_behind_the_other() -> None
                     y = lead[y]
                     chain.append(y)
                 expect.append(x in chain)
-            np.testing.assert_array_equal(on_leader_chain(lead, a, b), np.array(expect))
+            np.testing.assert_array_equal(LeaderChains(lead).contains(a, b), np.array(expect))
 
 
 @pytest.mark.slow

@@ -82,16 +82,10 @@ def test_inside_drivable_area(sim) -> None:
 
 
 @pytest.fixture(scope="module", params=SCENARIOS_ALL)
-def default_train(request: pytest.FixtureRequest) -> tuple[str, pl.DataFrame]:
+def default_train(request: pytest.FixtureRequest, default_train_tracks) -> tuple[str, pl.DataFrame]:
     """The default profile's training tracks of one scenario, as ``dvc repro`` simulates them
-    (params.yaml's counts, seed and knobs, per-task demand included)."""
-    sc = request.param
-    section = load_params(PARAMS)["simulate"]
-    short = PAPER_STREAM.by_scenario(sc).short
-    cfg = SimConfig.from_params(section, str(PARAMS), short)
-    n = section["profiles"]["default"]["train_samples"][short]
-    lmap = load_scenario_map(MAPS, sc)
-    return sc, simulate_scenario(lmap, sc, n, 1, seed=section["seed"], cfg=cfg)["train"]
+    (params.yaml's counts, seed and knobs, per-task demand included; conftest.py, shared with test_sim_all_maps)."""
+    return request.param, default_train_tracks(request.param)
 
 
 @pytest.mark.slow
@@ -203,14 +197,14 @@ def test_deterministic(tmp_path: Path) -> None:
     assert blobs[0] == blobs[1] and blobs[0] != blobs[2]
 
 
-def test_zs0_zs2_directions() -> None:
-    lmap = load_scenario_map(MAPS, "DR_CHN_Merging_ZS0")
+def test_zs0_zs2_directions(default_train_tracks) -> None:
+    """On the default profile's training tracks of the shared ZS map: ZS0 drives west, ZS2 east, on DESIGN's bands."""
     ys = {}
     for sc, cos_sign, (ylo, yhi) in (("DR_CHN_Merging_ZS0", -1, (958.0, 966.0)), ("DR_CHN_Merging_ZS2", 1, (938.0, 951.0))):
-        df = simulate_scenario(lmap, sc, 200, 1, seed=0, cfg=CFG)["train"]
+        df = default_train_tracks(sc)
         n = df.group_by("case_id", "track_id").agg(pl.len().alias("n"))
         targets = df.join(n.filter(pl.col("n") == N_FRAMES), on=["case_id", "track_id"]).filter(pl.col("frame_id") == 10)
-        assert targets.height >= 200
+        assert targets.height >= 600
         assert (np.sign(np.cos(targets["psi_rad"].to_numpy())) == cos_sign).mean() > 0.95
         y = targets["y"].to_numpy()
         ys[sc] = y
@@ -221,8 +215,8 @@ def test_zs0_zs2_directions() -> None:
         else:
             # ZS0: the simulated westbound carriageway is used over its whole length and all lanes
             # (it bows south to y ~ 951 m mid-map, and every entry lane gets the same demand), so
-            # only ~45 % of the targets fall in DESIGN's band of the real data (y ~ 958-966 m) and
-            # the median is ~958 m; see the simulator's limits.
+            # only ~47 % of the targets fall in DESIGN's band of the real data (y ~ 958-966 m) and
+            # the median is ~959 m; see the simulator's limits.
             assert in_band > 0.35 and np.median(y) > 956.0
     # The two tasks are separated: ZS0's targets lie north of ZS2's.
     zs0, zs2 = ys["DR_CHN_Merging_ZS0"], ys["DR_CHN_Merging_ZS2"]

@@ -1,5 +1,6 @@
 """The pipeline on tiny params in a temporary git + DVC repository: shared by the end-to-end tests
-(tests/test_experiment_e2e.py, tests/test_plugin_e2e.py, tests/test_sweep.py) and benchmarks/bench_sweep.py --tiny."""
+(tests/test_experiment_e2e.py, tests/test_plugin_e2e.py, tests/test_pipeline_e2e.py, tests/test_sweep.py,
+tests/test_sweep_faults.py) and benchmarks/bench_sweep.py --tiny."""
 from __future__ import annotations
 
 import os

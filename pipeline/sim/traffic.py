@@ -234,29 +234,34 @@ def leader_cycle_breakers(lead: np.ndarray, vid: np.ndarray) -> np.ndarray:
     return on_cycle & (vid == low)
 
 
-def on_leader_chain(lead: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per pair k: whether vehicle ``a[k]`` is on the chain of leaders of vehicle ``b[k]`` (``b[k]`` is queued behind
-    it, directly or through other cars), for a follower -> leader map ``lead`` without cycles (-1: no leader;
-    :func:`leader_cycle_breakers` removes them). Binary lifting: the 2^k-th leaders and the chain depths by pointer
-    doubling, then ``b``'s leader at ``a``'s depth."""
-    n = len(lead)
-    up = np.where(lead >= 0, lead, np.arange(n))
-    depth = (lead >= 0).astype(np.int64)
-    ups = [up]
-    for _ in range(int(np.ceil(np.log2(max(n, 2))))):
-        depth = depth + depth[up]
-        up = up[up]
-        ups.append(up)
-    depth = depth + depth[up]  # every chain is shorter than n <= 2^len(ups) links
-    d = depth[b] - depth[a]
-    x = b.copy()
-    for k, anc in enumerate(ups):
-        x = np.where((d > 0) & ((d >> k) & 1).astype(bool), anc[x], x)
-    return (d > 0) & (x == a)
+class LeaderChains:
+    """The chains of leaders of a follower -> leader map ``lead`` without cycles (-1: no leader;
+    :func:`leader_cycle_breakers` removes them), built once per step for the grant and the footprint watch. Binary
+    lifting: the 2^k-th leaders and the chain depths by pointer doubling."""
+
+    def __init__(self, lead: np.ndarray) -> None:
+        n = len(lead)
+        up = np.where(lead >= 0, lead, np.arange(n))
+        depth = (lead >= 0).astype(np.int64)
+        self.ups = [up]
+        for _ in range(int(np.ceil(np.log2(max(n, 2))))):
+            depth = depth + depth[up]
+            up = up[up]
+            self.ups.append(up)
+        self.depth = depth + depth[up]  # every chain is shorter than n <= 2^len(ups) links
+
+    def contains(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Per pair k: whether vehicle ``a[k]`` is on the chain of leaders of vehicle ``b[k]`` (``b[k]`` is queued
+        behind it, directly or through other cars): ``b``'s leader at ``a``'s depth is ``a``."""
+        d = self.depth[b] - self.depth[a]
+        x = b.copy()
+        for k, anc in enumerate(self.ups):
+            x = np.where((d > 0) & ((d >> k) & 1).astype(bool), anc[x], x)
+        return (d > 0) & (x == a)
 
 
 def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
-                    pairs: tuple[np.ndarray, np.ndarray] | None = None, lead: np.ndarray | None = None,
+                    pairs: tuple[np.ndarray, np.ndarray] | None = None, chains: LeaderChains | None = None,
                     freed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
     world ascending), the bumper gap (m, +inf: none) and speed along its heading (m/s) of a car of its world whose
@@ -264,8 +269,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
     other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
     catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
-    ``ignored`` are nobody's obstacle here, nor is a car to the cars on its chain of leaders (``lead``: each
-    vehicle's leader index, -1: none; :func:`on_leader_chain`): the route tables put it behind them, and yielding
+    ``ignored`` are nobody's obstacle here, nor is a car to the cars on its chain of leaders (``chains``: the
+    vehicles' :class:`LeaderChains`): the route tables put it behind them, and yielding
     to it would close a cycle (two lines that converge before a shared exit, the follower's footprint projected
     ahead of its leader's). Cars flagged in ``freed`` (the oldest car of a leader cycle, which drives on without its
     leader: :func:`leader_cycle_breakers`) watch every car, their old leader included. ``pairs``: the vehicles'
@@ -281,8 +286,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     if ignored is not None:
         near &= ~ignored[jj]
     ii, jj = ii[near], jj[near]
-    if lead is not None:
-        mine = ~on_leader_chain(lead, ii, jj)  # j queued behind i is i's follower, not its obstacle
+    if chains is not None:
+        mine = ~chains.contains(ii, jj)  # j queued behind i is i's follower, not its obstacle
         if freed is not None:
             mine |= freed[ii]
         ii, jj = ii[mine], jj[mine]
@@ -320,7 +325,7 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
 
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
                    gap: np.ndarray, v_l: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None,
-                   lead: np.ndarray | None = None) -> np.ndarray:
+                   chains: LeaderChains | None = None) -> np.ndarray:
     """Distance (m) from each active vehicle's front bumper to the stop point of its next
     conflict cluster where it must wait (+inf where it may go on); ``gap`` and ``v_l`` are the
     bumper gap (m) and speed (m/s) of its leader.
@@ -343,8 +348,8 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
       vehicle id: a strict total order, so the greedy grant in that order is well defined and
       the first claimant of every conflict group whose exit has room always goes;
     * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place;
-    * a holder queued behind the claimant (the claimant is on its chain of leaders ``lead``:
-      :func:`on_leader_chain`) cannot clear the zone before the claimant moves, so it does not hold the claimant
+    * a holder queued behind the claimant (the claimant is on its chain of leaders:
+      ``chains``, the vehicles' :class:`LeaderChains`) cannot clear the zone before the claimant moves, so it does not hold the claimant
       back: waiting for it would close a cycle (on a long zone of two converged lines, a queue that leaves one
       cluster and backs up to the next). The footprint watch still keeps the two apart.
 
@@ -376,7 +381,7 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     ii, jj = ii[keep], jj[keep]
     ra, rb = g.r[ii], g.r[jj]
     entry_i, entry_j = entry[ii], entry[jj]
-    behind = on_leader_chain(lead, ii, jj) if lead is not None else None
+    behind = chains.contains(ii, jj) if chains is not None else None
     fj, rj, vj = front[jj], rear[jj], g.v[jj]
     blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
     contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
@@ -387,7 +392,7 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
             continue
         b0, b1, eb, prio = z["b0"][ra, rb], z["b1"][ra, rb], z["eb"][ra, rb], z["prio"][ra, rb]
         holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
-        if lead is not None:
+        if behind is not None:
             holds &= ~behind
         eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
         priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj] & ~stalled[jj]
@@ -506,7 +511,8 @@ class TrafficSim:
             hard_gap = np.where(free, np.inf, hard_gap)  # the projected leader's 0.3 m would hold it as firmly
             a_l = np.where(lead >= 0, self.veh.acc[idx[np.maximum(lead, 0)]], 0.0)
             self._latch_arrivals(idx)
-            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs, lead)
+            chains = LeaderChains(lead)
+            zone_wait = conflict_grant(self.tab, self.cfg, self.veh, self.n_worlds, idx, grp, gap, v_l, pairs, chains)
             yielding = zone_wait < gap
             gap, v_l = np.where(yielding, zone_wait, gap), np.where(yielding, 0.0, v_l)
             a_l = np.where(yielding, 0.0, a_l)
@@ -515,7 +521,7 @@ class TrafficSim:
             # A car standing at a wait point is left to the grant that stops it there (yielding to it from inside a
             # cluster could hold both for ever).
             parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
-            seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, lead, free)
+            seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, chains, free)
             seen = seen_gap < gap
             gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
             yielding = yielding | seen
