@@ -18,6 +18,7 @@ from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_
 from pipeline.sim.routes import build_network
 from pipeline.sim.config import DT, MAX_TARGETS_PER_CASE, SimConfig, split_rng
 from pipeline.sim.simulate import simulate_scenario
+from pipeline.sim import traffic
 from pipeline.sim.traffic import TrafficSim, leaders
 from pipeline.tasks import PAPER_STREAM
 
@@ -120,7 +121,7 @@ def test_default_data_drives_every_route_lanelet(default_train) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["DR_USA_Intersection_GL", "DR_USA_Intersection_MA", "DR_USA_Roundabout_FT"])
-def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> None:
+def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str, monkeypatch) -> None:
     """No car stands inside one of its route's conflict clusters for more than 3 s unless it is
     queued (its leader's bumper within 8 m): a granted car clears the cluster."""
     section = load_params(PARAMS)["simulate"]
@@ -128,12 +129,22 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str) -> Non
     net = build_network(load_scenario_map(MAPS, scenario), scenario)
     sim = TrafficSim(net, cfg, split_rng(5, scenario, "train"), n_worlds=4)
     t = sim.tab
+    found: dict[str, np.ndarray] = {}
+
+    def recording(tab, cfg, n_worlds, f, c, pairs=None):  # the step's own leader search, seen from outside
+        out = leaders(tab, cfg, n_worlds, f, c, pairs)
+        if f is c:
+            found["gap"] = out[0]
+        return out
+
+    monkeypatch.setattr(traffic, "leaders", recording)
     standing = np.zeros(len(sim.veh.active))
     worst = 0.0
     for _ in range(int(240 / DT)):
-        idx, grp = sim._active_group()
-        gap = leaders(sim.tab, sim.cfg, sim.n_worlds, grp, grp)[0] if len(idx) else np.zeros(0)
+        idx, _ = sim._active_group()
+        found["gap"] = np.zeros(0)
         sim.step()
+        gap = found["gap"]
         s, half = sim.veh.s[idx], 0.5 * sim.veh.length[idx]
         start, end = t.cluster_start[sim.veh.route[idx]], t.cluster_end[sim.veh.route[idx]]
         inside = (((s + half)[:, None] > start) & ((s - half)[:, None] < end)).any(axis=1)
