@@ -101,10 +101,10 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
 
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
-#: repository (a sequential ``dvc repro``, 2-3 min beside the other workers), then runs the sweep. The two long
-#: simulation modules start at once on the other workers, so that the short unit-test modules are what is left when
-#: the repository is built. The modules on that repository come last, the longest first.
-FIRST_FILES: tuple[str, ...] = ("test_sweep.py", "test_simulate.py", "test_sim_all_maps.py")
+#: repository (a sequential ``dvc repro``, 2-3 min beside the other workers) while the other workers run the unit
+#: tests, then runs the sweep. The other modules on that repository come last, the longest first: by then it is
+#: built, and no worker waits long for it.
+FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
 LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_sweep_faults.py", "test_plugin_e2e.py",
                                "test_pipeline_e2e.py")
 
@@ -112,8 +112,6 @@ LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_sweep_faults.py",
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     def rank(item: pytest.Item) -> int:
         name = item.path.name
-        if name in FIRST_FILES:
-            return FIRST_FILES.index(name)
-        return len(FIRST_FILES) + 1 + LAST_FILES.index(name) if name in LAST_FILES else len(FIRST_FILES)
+        return 0 if name in FIRST_FILES else 2 + LAST_FILES.index(name) if name in LAST_FILES else 1
 
     items.sort(key=rank)  # stable: the order within each file and among the others is pytest's
