@@ -102,11 +102,10 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
 #: repository (a sequential ``dvc repro``, 2-3 min beside the other workers) while the other workers run the unit
-#: tests, then runs the sweep. The modules on that repository come last, the longest first; xdist hands a worker
-#: its next file as soon as two or fewer of its tests are pending, so the worker that takes the two-test
-#: experiment module takes the short plugin module with it, and the fault module goes to the next worker free.
+#: tests, then runs the sweep. The other modules on that repository come last, the longest first: by then it is
+#: built, and no worker waits long for it.
 FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
-LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_plugin_e2e.py", "test_sweep_faults.py",
+LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_sweep_faults.py", "test_plugin_e2e.py",
                                "test_pipeline_e2e.py")
 
 
