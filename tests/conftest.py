@@ -99,6 +99,16 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
     return _once(tmp_path_factory, "tiny-sequential", build)
 
 
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory):
+    """A Dask scheduler and two workers on 127.0.0.1 for one test module (tests/sweep_cluster.py)."""
+    from sweep_cluster import Cluster
+
+    c = Cluster(tmp_path_factory.mktemp("cluster"))
+    yield c
+    c.stop()
+
+
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
 #: repository (a sequential ``dvc repro``, 2-3 min beside the other workers) while the other workers run the unit

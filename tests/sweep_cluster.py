@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -33,6 +34,15 @@ def run_cmd(cmd: list[str], cwd: Path, ok: bool = True) -> subprocess.CompletedP
     if ok:
         assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
     return proc
+
+
+def copy_without_runs(repo: Path, name: str, *runs: str) -> Path:
+    """A copy of ``repo`` beside it named ``name`` (symlinks kept), without the run directories ``runs``."""
+    copy = repo.parent / name
+    shutil.copytree(repo, copy, symlinks=True)
+    for run in runs:
+        shutil.rmtree(copy / "runs" / run)
+    return copy
 
 
 def stale(repo: Path) -> set[str]:

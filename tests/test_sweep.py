@@ -34,13 +34,6 @@ def sequential(tiny_sequential: Path) -> Path:
     return tiny_sequential
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory):
-    c = Cluster(tmp_path_factory.mktemp("cluster"))
-    yield c
-    c.stop()
-
-
 def test_sweep_runs_every_stale_run_with_the_sequential_numbers(template: Path, sequential: Path, cluster: Cluster) -> None:
     """From the sequential repository without its runs (and without the reference predictors' metrics, an upstream
     stage that the driver runs first), the sweep makes every run with the sequential numbers."""

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import time
@@ -15,32 +14,17 @@ from pathlib import Path
 
 import pytest
 import yaml
-from sweep_cluster import Cluster, metrics, pid_alive, run_cmd, stale, sweep_env
+from sweep_cluster import Cluster, copy_without_runs, metrics, pid_alive, run_cmd, stale, sweep_env
 
 pytest.importorskip("distributed")
 
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def sequential(tiny_sequential: Path) -> Path:
-    """The session's tiny repository after a plain, sequential `dvc repro`: the reference numbers (read-only)."""
-    return tiny_sequential
-
-
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory):
-    c = Cluster(tmp_path_factory.mktemp("cluster"))
-    yield c
-    c.stop()
-
-
-def test_a_worker_killed_mid_run_loses_nothing(sequential: Path, cluster: Cluster) -> None:
-    repo = sequential.parent / "fault"
-    shutil.copytree(sequential, repo, symlinks=True)
-    run = "der/bs16/seed1"
+def test_a_worker_killed_mid_run_loses_nothing(tiny_sequential: Path, cluster: Cluster) -> None:
+    sequential, run = tiny_sequential, "der/bs16/seed1"
+    repo = copy_without_runs(sequential, "fault", run)
     run_dir = repo / "runs" / run
-    shutil.rmtree(run_dir)
     assert stale(repo) == {"train@der-16-1", "aggregate"}
     sweep = subprocess.Popen(["h2c-stage", "sweep", "--address", cluster.address], cwd=repo, env=sweep_env(),
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -79,13 +63,12 @@ def test_a_worker_killed_mid_run_loses_nothing(sequential: Path, cluster: Cluste
     assert stale(repo) == set()
 
 
-def test_a_run_with_an_impossible_param_fails_alone(sequential: Path) -> None:
-    repo = sequential.parent / "failing"
-    shutil.copytree(sequential, repo, symlinks=True)
+def test_a_run_with_an_impossible_param_fails_alone(tiny_sequential: Path) -> None:
+    sequential = tiny_sequential
+    repo = copy_without_runs(sequential, "failing", "der/bs8/seed0")
     params = yaml.safe_load((repo / "params.yaml").read_text())
     params["methods"]["er"]["replay_batch"] = 0
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    shutil.rmtree(repo / "runs" / "der" / "bs8" / "seed0")
     assert stale(repo) == {"train-extra@er-0", "train-extra@er-1", "train@der-8-0", "aggregate"}
     # a local cluster this time (no --address): two worker processes of the driver, on 127.0.0.1
     proc = run_cmd(["h2c-stage", "sweep", "--workers", "2"], repo, ok=False)
@@ -102,13 +85,10 @@ def test_a_run_with_an_impossible_param_fails_alone(sequential: Path) -> None:
     assert metrics(repo, "der/bs8/seed0") == metrics(sequential, "der/bs8/seed0")
 
 
-def test_a_killed_driver_rerun_picks_up_where_it_was(sequential: Path, cluster: Cluster) -> None:
-    repo = sequential.parent / "driver"
-    shutil.copytree(sequential, repo, symlinks=True)
-    run = "vanilla/bs0/seed1"
+def test_a_killed_driver_rerun_picks_up_where_it_was(tiny_sequential: Path, cluster: Cluster) -> None:
+    sequential, run = tiny_sequential, "vanilla/bs0/seed1"
+    repo = copy_without_runs(sequential, "driver", run, "er/bs8/seed1")
     run_dir = repo / "runs" / run
-    shutil.rmtree(run_dir)
-    shutil.rmtree(repo / "runs" / "er" / "bs8" / "seed1")
     assert stale(repo) == {"train-nomem@vanilla-1", "train-extra@er-1", "aggregate"}
     driver = subprocess.Popen(["h2c-stage", "sweep", "--address", cluster.address, "--stages", "train-nomem@*"],
                               cwd=repo, env=sweep_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
