@@ -5,30 +5,19 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import polars as pl
 import pytest
 from filelock import FileLock
-from tiny_pipeline import make_tiny_repo
+from tiny_pipeline import make_tiny_repo, run_e2e
 
 #: No DVC analytics from the tests' own repositories (those the tests `dvc init`): each dvc command there would
 #: start a `dvc daemon analytics` process (a second DVC start-up) that tries the network.
 os.environ["DVC_NO_ANALYTICS"] = "1"
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_in(repo: Path, cmd: list[str]) -> subprocess.CompletedProcess[str]:
-    """``cmd`` in ``repo`` with this interpreter's scripts first on PATH; a failure shows its output."""
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    env.pop("PYTHONPATH", None)
-    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=1200)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
-    return proc
 
 
 def _once(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
@@ -47,8 +36,8 @@ def _once(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[
 
 def _template(repo: Path) -> None:
     make_tiny_repo(repo)
-    run_in(repo, ["git", "add", "-A"])
-    run_in(repo, ["git", "commit", "-qm", "template"])
+    run_e2e(["git", "add", "-A"], repo)
+    run_e2e(["git", "commit", "-qm", "template"], repo)
 
 
 @pytest.fixture(scope="session")
@@ -94,7 +83,7 @@ def tiny_sequential(tmp_path_factory: pytest.TempPathFactory, tiny_template: Pat
     numbers. Read-only, as the template."""
     def build(repo: Path) -> None:
         shutil.copytree(tiny_template, repo, symlinks=True)
-        (repo / "first_repro.log").write_text(run_in(repo, ["dvc", "repro"]).stdout)
+        (repo / "first_repro.log").write_text(run_e2e(["dvc", "repro"], repo).stdout)
 
     return _once(tmp_path_factory, "tiny-sequential", build)
 

@@ -3,10 +3,7 @@ tiny repository, tests/tiny_pipeline.py), and their lock."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import polars as pl
@@ -18,7 +15,7 @@ from pipeline.data.loader import load_samples
 from pipeline.params import params_hash
 from pipeline.data.samples import META_PARAMS_HASH, META_SCHEMA_VERSION, META_SHAPES, SCHEMA_VERSION, stage_params
 from pipeline.tasks import PAPER_STREAM
-from tiny_pipeline import TINY_STREAM
+from tiny_pipeline import TINY_STREAM, run_e2e
 
 pytestmark = pytest.mark.slow
 
@@ -27,14 +24,6 @@ COLUMNS = {
     "scenario", "split", "case_id", "track_id", "origin_x", "origin_y", "origin_psi", "speed_now", "speed_final",
     "heading_now", "heading_final", "agents", "agents_valid", "future", "raster",
 }
-
-
-def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    env.pop("PYTHONPATH", None)
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
-    return proc
 
 
 @pytest.fixture(scope="module")
@@ -91,5 +80,5 @@ def test_repro_writes_samples_per_scenario_and_split(repo: Path) -> None:
 def test_repro_is_up_to_date_and_locked(repo: Path) -> None:
     lock = yaml.safe_load((repo / "dvc.lock").read_text())
     assert {f"preprocess@{s}" for s in SCENARIOS} | {f"simulate@{s}" for s in SCENARIOS} <= set(lock["stages"])
-    status = _run(["dvc", "status", *(f"{stage}@{s}" for stage in ("simulate", "preprocess") for s in SCENARIOS)], repo)
+    status = run_e2e(["dvc", "status", *(f"{stage}@{s}" for stage in ("simulate", "preprocess") for s in SCENARIOS)], repo)
     assert "changed" not in status.stdout, status.stdout
