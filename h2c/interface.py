@@ -14,6 +14,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from h2c.optim import Adam
+
 Batch = dict[str, Tensor]
 #: (model output, batch) -> per-sample task loss, shape [N].
 LossFn = Callable[[Tensor, Batch], Tensor]
@@ -43,7 +45,7 @@ class Learner:
     def __init__(self, model: nn.Module, loss_fn: LossFn, *, lr: float, generator: torch.Generator) -> None:
         self.model = model
         self.loss_fn = loss_fn
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        self.optimizer = Adam(model.parameters(), lr=lr)
         self.generator = generator
 
     @property

@@ -242,8 +242,8 @@ def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
 
 def _set_deterministic_algorithms(mode: bool, warn_only: bool) -> None:
     """``torch.use_deterministic_algorithms(mode, warn_only=warn_only)`` without its import of Inductor's config, a
-    compiler that no run uses: 0.7 s of a training process (which loads TorchDynamo anyway, through torch.optim)
-    and 3.5 s of ``aggregate`` (which does not). The flag it sets is the same; Inductor's copy is set too when a
+    compiler that no run uses: 0.7 s of a training process and 3.5 s of ``aggregate`` (neither loads TorchDynamo:
+    the learners' Adam is ``h2c.optim.Adam``). The flag it sets is the same; Inductor's copy is set too when a
     caller has already imported Inductor."""
     inductor = sys.modules.get("torch._inductor.config")
     if inductor is not None:
