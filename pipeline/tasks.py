@@ -169,6 +169,19 @@ def _groups(raw: Any, shorts: list[str], source: str) -> dict[str, int]:
     return dict(sorted(groups.items(), key=lambda kv: kv[1]))
 
 
+def _stream_names(section: object, source: str) -> str:
+    """The scenarios of the stream, for an error message: ``section``'s, or where a stage was given only its own
+    scenario's keys (none of them, for an unknown scenario), those of the ``stream`` section of the file ``source``."""
+    from pipeline.params import ParamsError, load_params
+
+    if not (isinstance(section, dict) and section):
+        try:
+            section = load_params(source).get("stream")
+        except ParamsError:
+            section = None
+    return ", ".join(map(str, section)) if isinstance(section, dict) and section else "none (the stream is empty)"
+
+
 def stream_short(params: dict[str, Any], scenario: str, source: str = "params.yaml") -> str:
     """The short name of ``scenario``, from ``stream.<scenario>.short`` only (what a per-scenario stage declares: its
     data do not depend on the scenario's position). An absent scenario is named with the stream's scenarios."""
@@ -176,8 +189,7 @@ def stream_short(params: dict[str, Any], scenario: str, source: str = "params.ya
 
     section = params.get("stream")
     if not isinstance(section, dict) or scenario not in section:
-        known = ", ".join(map(str, section)) if isinstance(section, dict) else "none"
-        raise ParamsError(f"{source}: scenario {scenario!r} is not in stream (it has: {known})")
+        raise ParamsError(f"{source}: scenario {scenario!r} is not in stream; expected one of: {_stream_names(section, source)}")
     entry = section[scenario]
     short = entry.get("short") if isinstance(entry, dict) else None
     if not isinstance(short, str) or not short.isalnum():

@@ -478,3 +478,20 @@ def test_sweep_dry_run_on_a_yaml_bomb_is_one_line(tmp_path: Path, monkeypatch) -
         f"{c}: &{c} [{', '.join(['*' + p] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi")))
     result, text = invoke(sweep_cli.main, ["--dry-run"])
     assert result.exit_code == 1 and "params.yaml: expands to more than 100,000 values" in text
+
+
+@pytest.mark.parametrize("stage", ["simulate", "preprocess"])
+def test_a_scenario_outside_the_stream_is_named_with_the_streams_scenarios(tmp_path: Path, stage: str) -> None:
+    """A per-scenario stage reads only its own scenario's stream keys (what dvc.yaml declares for it), so for an
+    unknown scenario it has none; the error names the stream's scenarios from the file given, not an empty list."""
+    import importlib
+
+    from pipeline.params import load_params
+
+    params = tmp_path / "other.yaml"
+    params.write_text((ROOT / "params.yaml").read_text())
+    module = importlib.import_module(f"pipeline.stages.{stage}")
+    result, text = invoke(module.main, ["--params", str(params), "--scenario", "DR_NOPE"])
+    stream = ", ".join(load_params(params)["stream"])
+    assert result.exit_code == 1, text
+    assert f"{params}: scenario 'DR_NOPE' is not in stream; expected one of: {stream}" in text, text
