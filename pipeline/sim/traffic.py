@@ -255,9 +255,11 @@ class LeaderChains:
         behind it, directly or through other cars): ``b``'s leader at ``a``'s depth is ``a``."""
         d = self.depth[b] - self.depth[a]
         x = b.copy()
-        for k, anc in enumerate(self.ups):
-            x = np.where((d > 0) & ((d >> k) & 1).astype(bool), anc[x], x)
-        return (d > 0) & (x == a)
+        on = d > 0
+        # the levels that some pair's depth difference needs (the higher bits of every d are 0)
+        for k in range(int(d.max()).bit_length() if on.any() else 0):
+            x = np.where(on & ((d >> k) & 1).astype(bool), self.ups[k][x], x)
+        return on & (x == a)
 
 
 def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
@@ -280,9 +282,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     if n < 2:
         return gap, v_seen
     ii, jj = pairs if pairs is not None else _same_world_pairs(snap["world"], snap["world"], n_worlds)
-    p = np.column_stack([snap["x"], snap["y"]])
-    vel = np.column_stack([snap["vx"], snap["vy"]])
-    near = (ii != jj) & (np.abs(p[ii] - p[jj]).max(axis=1) < WATCH_RANGE)
+    x, y = snap["x"], snap["y"]
+    near = (ii != jj) & (np.maximum(np.abs(x[ii] - x[jj]), np.abs(y[ii] - y[jj])) < WATCH_RANGE)
     if ignored is not None:
         near &= ~ignored[jj]
     ii, jj = ii[near], jj[near]
@@ -293,6 +294,8 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
         ii, jj = ii[mine], jj[mine]
     if not len(ii):
         return gap, v_seen
+    p = np.column_stack([x, y])
+    vel = np.column_stack([snap["vx"], snap["vy"]])
     h = np.column_stack([np.cos(snap["psi"]), np.sin(snap["psi"])])
     d = p[jj] - p[ii]
     ahead_i = (h[ii] * d).sum(axis=1)  # how far j lies ahead of i along i's heading (m)
