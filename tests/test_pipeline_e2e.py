@@ -82,3 +82,18 @@ def test_repro_is_up_to_date_and_locked(repo: Path) -> None:
     assert {f"preprocess@{s}" for s in SCENARIOS} | {f"simulate@{s}" for s in SCENARIOS} <= set(lock["stages"])
     status = run_e2e(["dvc", "status", *(f"{stage}@{s}" for stage in ("simulate", "preprocess") for s in SCENARIOS)], repo)
     assert "changed" not in status.stdout, status.stdout
+
+
+def test_bytecode_beside_the_code_changes_no_stage(repo: Path) -> None:
+    """Python writes ``__pycache__`` beside every module it imports (tests, ``h2c-report``, the stages themselves,
+    unless PYTHONDONTWRITEBYTECODE is set); the code directories that stages depend on (h2c/,
+    pipeline/train/learners/) must hash the same with and without it (.dvcignore), or every run looks stale."""
+    import subprocess
+    import sys
+
+    for code in ("h2c", "pipeline"):
+        shutil.rmtree(repo / code / "__pycache__", ignore_errors=True)
+    before = run_e2e(["dvc", "status", "--json"], repo).stdout
+    subprocess.run([sys.executable, "-m", "compileall", "-q", "h2c", "pipeline"], cwd=repo, check=True)
+    assert (repo / "h2c" / "__pycache__").is_dir() and (repo / "pipeline" / "train" / "learners" / "__pycache__").is_dir()
+    assert run_e2e(["dvc", "status", "--json"], repo).stdout == before
