@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import polars as pl
@@ -88,12 +90,10 @@ def test_bytecode_beside_the_code_changes_no_stage(repo: Path) -> None:
     """Python writes ``__pycache__`` beside every module it imports (tests, ``h2c-report``, the stages themselves,
     unless PYTHONDONTWRITEBYTECODE is set); the code directories that stages depend on (h2c/,
     pipeline/train/learners/) must hash the same with and without it (.dvcignore), or every run looks stale."""
-    import subprocess
-    import sys
-
-    for code in ("h2c", "pipeline"):
-        shutil.rmtree(repo / code / "__pycache__", ignore_errors=True)
+    code = ("h2c", "pipeline")
+    for cache in [c for d in code for c in (repo / d).rglob("__pycache__")]:  # what the stages' runs wrote
+        shutil.rmtree(cache)
     before = run_e2e(["dvc", "status", "--json"], repo).stdout
-    subprocess.run([sys.executable, "-m", "compileall", "-q", "h2c", "pipeline"], cwd=repo, check=True)
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *code], cwd=repo, check=True)
     assert (repo / "h2c" / "__pycache__").is_dir() and (repo / "pipeline" / "train" / "learners" / "__pycache__").is_dir()
     assert run_e2e(["dvc", "status", "--json"], repo).stdout == before
