@@ -5,6 +5,8 @@ import functools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.routes import DS, build_network, speed_cap
@@ -84,3 +86,20 @@ def test_lane_changes_never_cross_a_solid_line(task) -> None:
             shared = a.leftBound if rel == RelationType.Left else a.rightBound
             subtype = shared.attributes["subtype"] if "subtype" in shared.attributes else ""
             assert "solid" not in subtype, (a_id, b_id, subtype)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(5, 300), seed=st.integers(0, 2**32 - 1), lam=st.floats(1e-3, 1e3))
+def test_smoothing_spline_is_scipys_bit_for_bit(n: int, seed: int, lam: float) -> None:
+    """The vectorised penalty matrix changes no bit of scipy's fit: same knots, coefficients and values."""
+    from scipy.interpolate import make_smoothing_spline
+
+    from pipeline.sim.routes import smoothing_spline
+
+    rng = np.random.default_rng(seed)
+    x = np.cumsum(rng.uniform(0.05, 2.0, n))
+    y = rng.normal(scale=20.0, size=(n, 2))
+    ours, scipys = smoothing_spline(x, y, lam), make_smoothing_spline(x, y, lam=lam)
+    assert np.array_equal(ours.t, scipys.t) and np.array_equal(ours.c, scipys.c)
+    u = np.linspace(x[0] - 1.0, x[-1] + 1.0, 500)
+    assert np.array_equal(ours(u), scipys(u))

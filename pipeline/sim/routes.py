@@ -29,7 +29,8 @@ import lanelet2
 import numpy as np
 from lanelet2.routing import RelationType
 from scipy.spatial import cKDTree
-from scipy.interpolate import make_smoothing_spline
+from scipy.interpolate import BSpline
+from scipy.linalg import solve_banded
 from lanelet2.traffic_rules import Locations, Participants
 
 #: Spacing of the resampled driving lines (m).
@@ -184,6 +185,20 @@ def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, float]:
     return np.column_stack([np.interp(u, cum, xy[:, 0]), np.interp(u, cum, xy[:, 1])]), length
 
 
+class BoundSamples:
+    """Lanelet bounds resampled every ``DS`` m (:func:`_resample`), each once per road network: its routes share
+    their lanelets' bounds (a line string is its id and direction within one map)."""
+
+    def __init__(self) -> None:
+        self._samples: dict[tuple[int, bool], np.ndarray] = {}
+
+    def __call__(self, bound: lanelet2.core.ConstLineString3d) -> np.ndarray:
+        key = (bound.id, bound.inverted())
+        if key not in self._samples:
+            self._samples[key] = _resample(_polyline(bound), DS)[0]
+        return self._samples[key]
+
+
 def _moving_average(a: np.ndarray, half: int) -> np.ndarray:
     """Centred moving average along axis 0 with edge padding (keeps the ends in place)."""
     if half <= 0 or len(a) < 3:
@@ -224,6 +239,61 @@ class _Track:
         return out
 
 
+def _divided_difference_coefficients(windows: np.ndarray) -> np.ndarray:
+    """[m, p] coefficients of the divided difference over each row of ``windows`` ([m, p], distinct abscissas):
+    ``1 / prod_{k != i} (x_i - x_k)``, the product taken in order of k (scipy's ``_coeff_of_divided_diff``, per row)."""
+    out = np.empty(windows.shape)
+    for i in range(windows.shape[1]):
+        pp = np.ones(len(windows))
+        for k in range(windows.shape[1]):
+            if k != i:
+                pp *= windows[:, i] - windows[:, k]
+        out[:, i] = 1.0 / pp
+    return out
+
+
+def smoothing_spline(x: np.ndarray, y: np.ndarray, lam: float) -> BSpline:
+    """The cubic smoothing spline of ``y`` ([n, ...], n >= 5) over ascending knots ``x`` ([n]) with unit weights and
+    penalty ``lam``: scipy's ``make_smoothing_spline(x, y, lam=lam)`` (scipy 1.17), the same floating-point
+    operations in the same order, with its penalty matrix built for all knots at once instead of in a Python loop
+    per knot (scipy's loop was half the time of a road network's build) and the design matrix read densely. ``tests/test_routes.py`` checks equality
+    bit for bit."""
+    x = np.ascontiguousarray(x, dtype=float)
+    y = np.ascontiguousarray(y, dtype=float)
+    n = len(x)
+    t = np.r_[[x[0]] * 3, x, [x[-1]] * 3]
+    shape1 = y.shape[1:]
+    y = y.reshape((n, -1))
+    # design matrix in the natural-spline basis (scipy's equations (2.1.7))
+    xb = BSpline.design_matrix(x, t, 3).toarray()  # its stored values, indexed without scipy.sparse's overhead
+    X = np.zeros((5, n))
+    k = np.arange(n - 4)
+    for i in range(1, 4):
+        X[i, 2:-2] = xb[i + k, 3 + k]
+    X[1, 1] = xb[0, 0]
+    X[2, :2] = ((x[2] + x[1] - 2 * x[0]) * xb[0, 0], xb[1, 1] + xb[1, 2])
+    X[3, :2] = ((x[2] - x[0]) * xb[1, 1], xb[2, 2])
+    X[1, -2:] = (xb[-3, -3], (x[-1] - x[-3]) * xb[-2, -2])
+    X[2, -2:] = (xb[-2, -3] + xb[-2, -2], (2 * x[-1] - x[-2] - x[-3]) * xb[-1, -1])
+    X[3, -2] = xb[-1, -1]
+    # penalty matrix (unit weights)
+    wE = np.zeros((5, n))
+    wE[2:, 0] = _divided_difference_coefficients(x[None, :3])[0]
+    wE[1:, 1] = _divided_difference_coefficients(x[None, :4])[0]
+    wE[:, 2:n - 2] = ((x[4:] - x[:-4])[:, None] * _divided_difference_coefficients(
+        np.lib.stride_tricks.sliding_window_view(x, 5))).T
+    wE[:-1, -2] = -_divided_difference_coefficients(x[None, -4:])[0]
+    wE[:-2, -1] = _divided_difference_coefficients(x[None, -3:])[0]
+    wE *= 6
+    c = solve_banded((2, 2), X + lam * wE, y)
+    c = c.reshape((n, *shape1))
+    c0, c1, cm0, cm1 = c[0:1], c[1:2], c[-1:-2:-1], c[-2:-3:-1]
+    # back to the B-spline basis (scipy's equations (2.2.10))
+    coef = np.r_[c0 * (t[5] + t[4] - 2 * t[3]) + c1, c0 * (t[5] - t[3]) + c1, c[1:-1],
+                 cm0 * (t[-4] - t[-6]) + cm1, cm0 * (2 * t[-4] - t[-5] - t[-6]) + cm1]
+    return BSpline.construct_fast(t, coef, 3, axis=0)
+
+
 def smooth_line(xy: np.ndarray, wavelength: float) -> np.ndarray:
     """Cubic smoothing spline (curvature-continuous) through a densely sampled polyline, evaluated
     at its samples; wiggles shorter than ``wavelength`` (m) are damped.
@@ -239,10 +309,11 @@ def smooth_line(xy: np.ndarray, wavelength: float) -> np.ndarray:
         return xy.copy()
     fit = np.column_stack([np.interp(knots, cum, xy[:, k]) for k in range(2)])
     lam = (wavelength / (2.0 * np.pi)) ** 4 / SMOOTH_FIT_STEP
-    return make_smoothing_spline(knots, fit, lam=lam)(cum)  # x and y in one fit (one banded solve, two columns)
+    return smoothing_spline(knots, fit, lam)(cum)  # x and y in one fit (one banded solve, two columns)
 
 
-def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet]) -> np.ndarray:
+def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet],
+               bounds: BoundSamples | None = None) -> np.ndarray:
     """Lateral offset (m, + left) from ``line`` (sampled every ``DS`` m, headings in rad) to the
     line a driver takes who cuts the curves within the lanelets' width.
 
@@ -250,17 +321,15 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     its offset is clipped to the room left between the car's side and the nearest bound of the
     path's lanelets (less :data:`CUT_CLEARANCE`) and to :data:`CUT_MAX`, then smoothed so that
     its slope stays continuous. On ordinary lanes the room is a few decimetres; on wide lanelets
-    (roundabout rings, wide turns) it is up to ``CUT_MAX``.
+    (roundabout rings, wide turns) it is up to ``CUT_MAX``. ``bounds``: the network's resampled bounds, if shared.
     """
     if len(line) < 5:
         return np.zeros(len(line))
     normal = np.column_stack([-np.sin(heading), np.cos(heading)])
     wide = smooth_line(line, CUT_WAVELENGTH)
     offset = ((wide - line) * normal).sum(axis=1)
-    bounds = np.concatenate(
-        [_resample(_polyline(b), DS)[0] for ll in path for b in (ll.leftBound, ll.rightBound)]
-    )
-    room_to_bound, _ = cKDTree(bounds).query(line)
+    bounds = BoundSamples() if bounds is None else bounds
+    room_to_bound, _ = cKDTree(np.concatenate([bounds(b) for ll in path for b in (ll.leftBound, ll.rightBound)])).query(line)
     room = np.clip(np.minimum(room_to_bound - VEHICLE_HALF_WIDTH - CUT_CLEARANCE, CUT_MAX), 0.0, None)
     # The room shrinks smoothly (a minimum filter, then averaging) so the clipped offset stays smooth.
     room = _shrink_smoothly(room)
@@ -281,23 +350,25 @@ def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1)
 
 
 def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet],
-                 graph: lanelet2.routing.RoutingGraph) -> tuple[np.ndarray, np.ndarray]:
+                 graph: lanelet2.routing.RoutingGraph, bounds: BoundSamples | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Distance (m) from each sample of ``line`` (every ``DS`` m, headings in rad) to the nearest point on its left
     and on its right of the bounds of the path's lanelets and of the lanelets that merge into or diverge from the
     path (their traffic drives alongside), shrunk smoothly (:func:`_shrink_smoothly`). On a lane change the line
-    crosses a bound, so the room there falls to about zero and drivers return to the line."""
+    crosses a bound, so the room there falls to about zero and drivers return to the line. ``bounds``: the
+    network's resampled bounds, if shared."""
     if len(line) < 5:
         return np.zeros(len(line)), np.zeros(len(line))
     ids = {ll.id for ll in path}
     beside = {p.id: p for nxt in path[1:] for p in graph.previous(nxt) if p.id not in ids}
     beside |= {f.id: f for ll in path[:-1] for f in graph.following(ll) if f.id not in ids}
     normal = np.column_stack([-np.sin(heading), np.cos(heading)])
+    bounds = BoundSamples() if bounds is None else bounds
     out = []
     for side, sign in (("leftBound", 1.0), ("rightBound", -1.0)):
-        own = np.concatenate([_resample(_polyline(getattr(ll, side)), DS)[0] for ll in path])
+        own = np.concatenate([bounds(getattr(ll, side)) for ll in path])
         dist, _ = cKDTree(own).query(line)
         if beside:
-            pts = np.concatenate([_resample(_polyline(b), DS)[0] for ll in beside.values() for b in (ll.leftBound, ll.rightBound)])
+            pts = np.concatenate([bounds(b) for ll in beside.values() for b in (ll.leftBound, ll.rightBound)])
             d, j = cKDTree(pts).query(line)
             on_side = sign * ((pts[j] - line) * normal).sum(axis=1) > 0.0
             dist = np.where(on_side, np.minimum(dist, d), dist)
@@ -344,8 +415,11 @@ def build_route(
     graph: lanelet2.routing.RoutingGraph,
     rules: lanelet2.traffic_rules.TrafficRules,
     stop_lines: dict[int, list[np.ndarray]],
+    bounds: BoundSamples | None = None,
 ) -> Route:
-    """Driving line, speed limit and stop lines of one lanelet path (see the module docstring)."""
+    """Driving line, speed limit and stop lines of one lanelet path (see the module docstring); ``bounds``: the
+    network's resampled lanelet bounds, shared by its routes."""
+    bounds = BoundSamples() if bounds is None else bounds
     # Split the path into lane-change-free tracks.
     groups: list[list[lanelet2.core.ConstLanelet]] = [[path[0]]]
     for a, b in zip(path[:-1], path[1:]):
@@ -401,7 +475,7 @@ def build_route(
     limit[~np.isfinite(limit)] = np.nanmin(limit[np.isfinite(limit)])
     lines = [ln for ll in path for ln in stop_lines.get(ll.id, [])]
     stops = np.unique(np.round(np.array(_stop_positions(line, lines), dtype=np.float64), 2))
-    room_left, room_right = lateral_room(line, heading, path, graph)
+    room_left, room_right = lateral_room(line, heading, path, graph, bounds)
     return Route(
         entry=path[0].id,
         exit=path[-1].id,
@@ -412,7 +486,7 @@ def build_route(
         speed_limit=limit,
         lanelet_ranges=ranges,
         stop_s=stops,
-        cut=cut_offset(line, heading, path),
+        cut=cut_offset(line, heading, path, bounds),
         room_left=room_left,
         room_right=room_right,
     )
@@ -429,11 +503,12 @@ def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
     entries, exits = entries_and_exits(lmap, graph)
     stop_lines = all_way_stop_lines(lmap)
     routes = []
+    bounds = BoundSamples()
     for a in entries:
         for b in exits:
             path = graph.shortestPath(a, b)
             if path is not None:
-                routes.append(build_route(list(path), graph, rules, stop_lines))
+                routes.append(build_route(list(path), graph, rules, stop_lines, bounds))
     sign = DIRECTION_SPLIT.get(scenario)
     if sign is not None:
         routes = [r for r in routes if np.sign(np.cos(r.mean_heading)) == sign]
