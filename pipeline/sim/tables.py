@@ -140,16 +140,15 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
     # intersection, e.g. a turn ending alongside a straight lane): the converged stretch counts
     # as a shared run without priority.
     trees = [cKDTree(r.xy) for r in routes]
+    near = _near_pairs([r.xy for r in routes], CONVERGE_DIST)
     for ia, ra_ in enumerate(routes):
         for ib, rb_ in enumerate(routes):
             if ia != ib:  # after a diverge, b's vehicles stay relevant while the lines are close
                 for run in runs[ia, ib]:
                     j1 = int(np.ceil(run[2] / DS))
                     if j1 < len(rb_.xy) - 1:
-                        d, _ = trees[ia].query(rb_.xy[j1:], distance_upper_bound=CONVERGE_DIST)
-                        far = ~np.isfinite(d)
-                        run[2] = max(run[2], (j1 + (int(np.argmax(far)) if far.any() else len(d))) * DS)
-            if ia == ib or runs[ia, ib]:
+                        run[2] = max(run[2], (j1 + _first_far(trees[ia], rb_.xy[j1:], CONVERGE_DIST)) * DS)
+            if ia == ib or runs[ia, ib] or not near[ia, ib]:
                 continue
             d, jb = trees[ib].query(ra_.xy, distance_upper_bound=CONVERGE_DIST)
             close = np.isfinite(d)
@@ -178,6 +177,34 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
             tab["off"][ia, ib, j], tab["b0"][ia, ib, j], tab["b1"][ia, ib, j] = o, lo, hi
             tab["prio"][ia, ib, j] = prio
     return tab
+
+
+def _near_pairs(lines: list[np.ndarray], dist: float) -> np.ndarray:
+    """[R, R] bool: whether some point of line a may lie within ``dist`` (m) of some point of line b. A grid of
+    ``dist``-sized cells: two points that close lie in the same or adjacent cells, so False is exact (True may
+    not be)."""
+    cells = [np.unique(np.floor(xy / dist).astype(np.int64) @ np.array([1 << 32, 1])) for xy in lines]
+    around = np.array([(dx << 32) + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
+    grown = [np.unique((c[:, None] + around).ravel()) for c in cells]
+    nr = len(lines)
+    out = np.zeros((nr, nr), dtype=bool)
+    for ia in range(nr):
+        for ib in range(ia, nr):
+            out[ia, ib] = out[ib, ia] = len(np.intersect1d(grown[ia], cells[ib], assume_unique=True)) > 0
+    return out
+
+
+def _first_far(tree: cKDTree, xy: np.ndarray, dist: float) -> int:
+    """Index of the first point of ``xy`` with no point of ``tree`` within ``dist`` (``len(xy)`` if none), queried
+    in growing chunks from the start (each point's query is independent of the others)."""
+    start, step = 0, 16
+    while start < len(xy):
+        d, _ = tree.query(xy[start:start + step], distance_upper_bound=dist)
+        far = ~np.isfinite(d)
+        if far.any():
+            return start + int(np.argmax(far))
+        start, step = start + step, 4 * step
+    return len(xy)
 
 
 def _slope(a: np.ndarray) -> np.ndarray:
@@ -209,6 +236,20 @@ def _intervals(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs ``[i0, i1)`` of True in a 1-D bool array."""
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+class _PassesAgain:
+    """The samples of a driving line that another sample of it, more than :data:`OTHER_PASS` m of arc length
+    away, lies within ``span`` m of (a margin for rounding added): ``mask`` [P] bool, ``index`` (their indices)
+    and a k-d ``tree`` of them."""
+
+    def __init__(self, xy: np.ndarray, tree: cKDTree, span: float) -> None:
+        pairs = tree.query_pairs(span + 1e-6, output_type="ndarray")
+        pairs = pairs[np.abs(pairs[:, 0] - pairs[:, 1]) * DS > OTHER_PASS]
+        self.mask = np.zeros(len(xy), dtype=bool)
+        self.mask[pairs.ravel()] = True
+        self.index = np.flatnonzero(self.mask)
+        self.tree = cKDTree(xy[self.index])
 
 
 def _lanelet_per_sample(route: Route) -> np.ndarray:
@@ -245,6 +286,7 @@ def _conflict_tables(
     """
     nr = len(routes)
     trees = [cKDTree(r.xy) for r in routes]
+    boxes = [(r.xy.min(axis=0), r.xy.max(axis=0)) for r in routes]
     lanelets = [set(r.lanelets) for r in routes]
     sample_ll = [_lanelet_per_sample(r) for r in routes]
     conflict_arr = np.array(sorted(conflicts), dtype=np.int64).reshape(-1, 2)
@@ -252,7 +294,9 @@ def _conflict_tables(
 
     def conflicting(la: np.ndarray, lb: np.ndarray) -> np.ndarray:
         """Element-wise: lanelets ``la[k]`` and ``lb[k]`` conflict in the routing graph."""
-        return np.isin(la * (1 << 32) + lb, conflict_keys)
+        key = la * (1 << 32) + lb
+        at = np.minimum(np.searchsorted(conflict_keys, key), len(conflict_keys) - 1)
+        return conflict_keys[at] == key if len(conflict_keys) else np.zeros(len(key), dtype=bool)
 
     def excluded(ia: int, ib: int, ia_idx: np.ndarray, jb: np.ndarray) -> np.ndarray:
         """Sample pairs (``ia_idx`` on route ia, ``jb`` on route ib) on the same lanelet, at the same place of a
@@ -280,7 +324,13 @@ def _conflict_tables(
         another pass of route ib (more than :data:`OTHER_PASS` m of arc length from the nearest) is tried: a route
         round a ring drives beside its own entry's neighbour late and crosses it early."""
         xa, xb = routes[ia].xy, routes[ib].xy
-        d, jb = trees[ib].query(xa, distance_upper_bound=bound)
+        # only the samples of ia within ``bound`` of route ib's bounding box can have a neighbour on ib (the others
+        # get what the query gives a point without one: distance inf, index len(xb))
+        lo, hi = boxes[ib][0] - bound, boxes[ib][1] + bound
+        inside = np.flatnonzero(((xa >= lo) & (xa <= hi)).all(axis=1))
+        d, jb = np.full(len(xa), np.inf), np.full(len(xa), len(xb), dtype=np.intp)
+        if len(inside):
+            d[inside], jb[inside] = trees[ib].query(xa[inside], distance_upper_bound=bound)
         jb = np.minimum(jb, len(xb) - 1)
         idx = np.arange(len(xa))
 
@@ -289,11 +339,14 @@ def _conflict_tables(
             return ok & ~excluded(ia, ib, i, j) & conflicting(sample_ll[ia][i], sample_ll[ib][j])
 
         ok = conflict(idx, jb, d)
-        rest = np.flatnonzero(~ok & np.isfinite(d)) if returns[ib] else np.zeros(0, dtype=np.int64)
+        # another pass of ib within ``bound`` of a sample is within 2 bound <= span of its nearest sample jb, and more
+        # than OTHER_PASS m of arc length from it: both are samples of ib that pass again (:data:`again`), and only
+        # those are searched
+        rest = np.flatnonzero(~ok & np.isfinite(d) & again[ib].mask[jb]) if returns[ib] else np.zeros(0, dtype=np.int64)
         if len(rest):
-            pairs = cKDTree(xa[rest]).sparse_distance_matrix(trees[ib], bound, output_type="ndarray")
-            order = np.lexsort((pairs["j"], pairs["i"]))
-            ii, jj, dist = rest[pairs["i"][order]], pairs["j"][order].astype(np.int64), pairs["v"][order]
+            pairs = cKDTree(xa[rest]).sparse_distance_matrix(again[ib].tree, bound, output_type="ndarray")
+            order = np.lexsort((pairs["j"], pairs["i"]))  # by (i, j on ib): the index map is increasing
+            ii, jj, dist = rest[pairs["i"][order]], again[ib].index[pairs["j"][order]].astype(np.int64), pairs["v"][order]
             other = np.abs(jj - jb[ii]) * DS > OTHER_PASS
             ii, jj, dist = ii[other], jj[other], dist[other]
             best = np.full(len(xa), np.inf)
@@ -314,10 +367,11 @@ def _conflict_tables(
     # Routes that pass one place twice (samples closer than twice the largest conflict reach in space, more than
     # OTHER_PASS m apart along the route): only there can the nearest sample hide a crossing.
     span = 2.0 * (CONFLICT_DIST + 2.0 * max(float(r.max()) for r in reach))
-    returns = []
+    returns, again = [], []
     for r, tree in zip(routes, trees):
         pairs = tree.query_pairs(span, output_type="ndarray")
         returns.append(bool(len(pairs)) and bool((np.abs(pairs[:, 0] - pairs[:, 1]) * DS > OTHER_PASS + span).any()))
+        again.append(_PassesAgain(r.xy, tree, span) if returns[-1] else None)
     zones: dict[tuple[int, int], list[list[float]]] = {}
     for ia in range(nr):
         for ib in range(ia + 1, nr):
