@@ -127,14 +127,17 @@ def _data_digests(params_file: Path, env: dict[str, str], pinned_stage: bool) ->
     (``python -m``, re-executed into the pinned environment); else in-process under ``env`` exactly."""
     p = yaml.safe_load(params_file.read_text())
     raw, samples = Path(p["data"]["raw_root"]), Path(p["data"]["samples_dir"])
-    for scenario in SCENARIOS:
-        for stage in ("simulate", "preprocess"):
-            args = ["--params", str(params_file), "--scenario", scenario]
-            if pinned_stage:
-                _run([sys.executable, "-m", f"pipeline.stages.{stage}", *args], env)
-            else:
-                code = f"import sys, typer; from pipeline.stages.{stage} import main; sys.argv = ['x', *{args!r}]; typer.run(main)"
-                _run([sys.executable, "-c", code], env)
+    calls = [(stage, ["--params", str(params_file), "--scenario", scenario])
+             for scenario in SCENARIOS for stage in ("simulate", "preprocess")]
+    if pinned_stage:
+        for stage, args in calls:
+            _run([sys.executable, "-m", f"pipeline.stages.{stage}", *args], env)
+    else:  # every stage in one interpreter: its environment is exactly ``env`` (imported, a stage does not re-execute)
+        code = "import sys, typer\n" + "".join(
+            f"from pipeline.stages.{stage} import main\nsys.argv = ['x', *{args!r}]\n"
+            "try:\n    typer.run(main)\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            for stage, args in calls)
+        _run([sys.executable, "-c", code], env)
     files = sorted([*raw.rglob("*.csv"), *samples.rglob("*.parquet")])
     assert len(files) == 4 * len(SCENARIOS)
     return {str(f.relative_to(f.parents[1])): _md5(f) for f in files}
