@@ -13,9 +13,10 @@ from scipy.spatial import cKDTree
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.config import DT, SimConfig, split_rng
 from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet_paths, lateral_room, vehicle_rules
-from pipeline.sim.simulate import simulate_scenario
+from pipeline.sim.simulate import simulate_scenario, simulate_split
 from pipeline.sim.tables import route_tables
 from pipeline.params import load_params
+from pipeline.tasks import PAPER_STREAM
 from pipeline.sim.traffic import (LeaderChains, TrafficSim, enhanced_idm, footprint_watch, idm_acceleration,
                                    leader_cycle_breakers)
 
@@ -106,6 +107,35 @@ def test_route_counter_counts_the_written_tracks() -> None:
     assert [(r["entry"], r["exit"]) for r in routes] == [(r.entry, r.exit) for r in net.routes]
     for split in ("train", "val"):
         assert sum(r[f"{split}_tracks"] for r in routes) == tables[split].select("case_id", "track_id").n_unique()
+
+
+class _EveryRouteDriven(Exception):
+    """Raised by the progress callback of :func:`test_the_paper_profile_drives_every_entry_exit_pair`."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", PAPER_STREAM.scenarios)
+def test_the_paper_profile_drives_every_entry_exit_pair(scenario: str) -> None:
+    """The `paper` profile's training split (params.yaml's counts, seed and per-task knobs) writes a track on every
+    entry-exit route of the network. The split is cut window by window, in time order, so the run stopped at the
+    first window after which every route has a track is a prefix of the stage's run (same worlds, same random
+    stream): what that prefix drove, the whole split drives. The paper's counts take about 50 min to simulate;
+    every route is driven within the first 1-3 % of them."""
+    section = load_params("params.yaml")["simulate"]
+    short = PAPER_STREAM.by_scenario(scenario).short
+    cfg = SimConfig.from_params(section, "params.yaml", short)
+    goal = section["profiles"]["paper"]["train_samples"][short]
+    net = build_network(load_scenario_map(MAPS, scenario), scenario)
+    tracks = np.zeros(len(net.routes), dtype=np.int64)
+
+    def stop_once_every_route_is_driven(_: int) -> None:
+        if (tracks > 0).all():
+            raise _EveryRouteDriven
+
+    with pytest.raises(_EveryRouteDriven):
+        simulate_split(net, cfg, split_rng(section["seed"], scenario, "train"), n_samples=goal,
+                       progress=stop_once_every_route_is_driven, tables=route_tables(net, cfg), route_tracks=tracks)
+        pytest.fail(f"{scenario}: no track on {[(r.entry, r.exit) for r, k in zip(net.routes, tracks) if not k]}")
 
 
 @pytest.mark.slow
