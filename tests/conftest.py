@@ -104,8 +104,8 @@ def cluster(tmp_path_factory: pytest.TempPathFactory):
 #: tests, then runs the sweep. The other modules on that repository come last, the longest first: by then it is
 #: built, and no worker waits long for it.
 FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
-LAST_FILES: tuple[str, ...] = ("test_experiment_e2e.py", "test_sweep_faults.py", "test_plugin_e2e.py",
-                               "test_pipeline_e2e.py")
+LAST_FILES: tuple[str, ...] = ("test_sweep_faults.py", "test_experiment_e2e.py", "test_plugin_e2e.py",
+                               "test_pipeline_e2e.py")  # 45-58, 37-44, 26-27 and 5 s in make test (2 vCPUs)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
