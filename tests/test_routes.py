@@ -103,3 +103,24 @@ def test_smoothing_spline_is_scipys_bit_for_bit(n: int, seed: int, lam: float) -
     assert np.array_equal(ours.t, scipys.t) and np.array_equal(ours.c, scipys.c)
     u = np.linspace(x[0] - 1.0, x[-1] + 1.0, 500)
     assert np.array_equal(ours(u), scipys(u))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), dist=st.floats(0.5, 10.0))
+def test_the_near_pairs_grid_never_misses_two_close_lines(seed: int, dist: float) -> None:
+    """The route tables skip the k-d query of a route pair that the grid calls far: that must mean no two points
+    within ``dist``, lines touching at exactly ``dist`` included."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.sim.tables import _near_pairs
+
+    rng = np.random.default_rng(seed)
+    lines = [np.cumsum(rng.normal(scale=dist, size=(int(rng.integers(1, 30)), 2)), axis=0) + rng.uniform(-40, 40, 2)
+             for _ in range(6)]
+    lines.append(lines[0][:1] + np.array([[dist, 0.0]]))  # exactly dist from a point of line 0
+    near = _near_pairs(lines, dist)
+    for a, la in enumerate(lines):
+        for b, lb in enumerate(lines):
+            d, _ = cKDTree(lb).query(la, distance_upper_bound=dist * (1 + 1e-12))
+            if np.isfinite(d).any():
+                assert near[a, b], (a, b, d.min())

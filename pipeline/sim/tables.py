@@ -181,9 +181,10 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
 
 def _near_pairs(lines: list[np.ndarray], dist: float) -> np.ndarray:
     """[R, R] bool: whether some point of line a may lie within ``dist`` (m) of some point of line b. A grid of
-    ``dist``-sized cells: two points that close lie in the same or adjacent cells, so False is exact (True may
-    not be)."""
-    cells = [np.unique(np.floor(xy / dist).astype(np.int64) @ np.array([1 << 32, 1])) for xy in lines]
+    cells a little larger than ``dist`` (a margin for rounding): two points that close lie in the same or adjacent
+    cells, so False is exact (True may not be)."""
+    cell = dist * (1.0 + 1e-6)
+    cells = [np.unique(np.floor(xy / cell).astype(np.int64) @ np.array([1 << 32, 1])) for xy in lines]
     around = np.array([(dx << 32) + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
     grown = [np.unique((c[:, None] + around).ravel()) for c in cells]
     nr = len(lines)
@@ -324,9 +325,9 @@ def _conflict_tables(
         another pass of route ib (more than :data:`OTHER_PASS` m of arc length from the nearest) is tried: a route
         round a ring drives beside its own entry's neighbour late and crosses it early."""
         xa, xb = routes[ia].xy, routes[ib].xy
-        # only the samples of ia within ``bound`` of route ib's bounding box can have a neighbour on ib (the others
-        # get what the query gives a point without one: distance inf, index len(xb))
-        lo, hi = boxes[ib][0] - bound, boxes[ib][1] + bound
+        # only the samples of ia within ``bound`` of route ib's bounding box (a margin for rounding added) can have a
+        # neighbour on ib (the others get what the query gives a point without one: distance inf, index len(xb))
+        lo, hi = boxes[ib][0] - (bound + 1e-6), boxes[ib][1] + (bound + 1e-6)
         inside = np.flatnonzero(((xa >= lo) & (xa <= hi)).all(axis=1))
         d, jb = np.full(len(xa), np.inf), np.full(len(xa), len(xb), dtype=np.intp)
         if len(inside):
