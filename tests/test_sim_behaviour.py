@@ -120,7 +120,7 @@ def test_the_paper_profile_drives_every_entry_exit_pair(scenario: str) -> None:
     entry-exit route of the network. The split is cut window by window, in time order, so the run stopped at the
     first window after which every route has a track is a prefix of the stage's run (same worlds, same random
     stream): what that prefix drove, the whole split drives. The paper's counts take about 50 min to simulate;
-    every route is driven within the first 1-3 % of them."""
+    every route is driven within the first 1-6 % of them (GL 1.0 %, LN 5.8 %)."""
     section = load_params("params.yaml")["simulate"]
     short = PAPER_STREAM.by_scenario(scenario).short
     cfg = SimConfig.from_params(section, "params.yaml", short)

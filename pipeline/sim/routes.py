@@ -256,8 +256,8 @@ def smoothing_spline(x: np.ndarray, y: np.ndarray, lam: float) -> BSpline:
     """The cubic smoothing spline of ``y`` ([n, ...], n >= 5) over ascending knots ``x`` ([n]) with unit weights and
     penalty ``lam``: scipy's ``make_smoothing_spline(x, y, lam=lam)`` (scipy 1.17), the same floating-point
     operations in the same order, with its penalty matrix built for all knots at once instead of in a Python loop
-    per knot (scipy's loop was half the time of a road network's build) and the design matrix read densely. ``tests/test_routes.py`` checks equality
-    bit for bit."""
+    per knot (scipy's loop was half the time of a road network's build) and the design matrix read densely.
+    ``tests/test_routes.py`` checks equality bit for bit."""
     x = np.ascontiguousarray(x, dtype=float)
     y = np.ascontiguousarray(y, dtype=float)
     n = len(x)

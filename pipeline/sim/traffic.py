@@ -134,22 +134,20 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
     lead_of = np.full(n, -1, dtype=np.int64)
     if n and len(c.s):
         ii, jj = pairs if pairs is not None else _same_world_pairs(f.w, c.w, n_worlds)
-        # the route pair as one flat index into the [R, R] tables (one gather each, not a two-array fancy index)
-        rr = f.r[ii] * len(t.npts) + c.r[jj]
+        rr, at = t.pair_index(f.r[ii], c.r[jj]), t.by_pair
         sj, si, hj = c.s[jj], f.s[ii], 0.5 * c.L[jj]
         # Cheap bounds over the pair's runs first: most pairs cannot interact.
-        b0_min = t.b0_min.reshape(-1).take(rr)
-        lead = (sj + t.off_max.reshape(-1).take(rr) - si > 1e-6) & (sj + t.off_min.reshape(-1).take(rr) - si < cfg.lookahead)
-        lead &= (sj - hj <= t.b1_max.reshape(-1).take(rr)) & (sj >= b0_min - cfg.merge_zone)
-        yld = t.yields_any.reshape(-1).take(rr) & (sj - hj < t.b0_max.reshape(-1).take(rr) + 1.0) & (b0_min - sj < cfg.lookahead)
+        b0_min = at(t.b0_min, rr)
+        lead = (sj + at(t.off_max, rr) - si > 1e-6) & (sj + at(t.off_min, rr) - si < cfg.lookahead)
+        lead &= (sj - hj <= at(t.b1_max, rr)) & (sj >= b0_min - cfg.merge_zone)
+        yld = at(t.yields_any, rr) & (sj - hj < at(t.b0_max, rr) + 1.0) & (b0_min - sj < cfg.lookahead)
         keep = np.flatnonzero(lead | yld)
         ii, jj, rr, sj, si, hj = ii[keep], jj[keep], rr[keep], sj[keep], si[keep], hj[keep]
         vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
-        zfb = t.zone_first_b.reshape(-1).take(rr)
+        zfb = at(t.zone_first_b, rr)
         c_stop = c.zone_stop[jj]
         # Every run of the pair at once: [K, pairs] arrays, the vehicles' values broadcast over the runs.
-        nk = t.off.shape[0]
-        off, b0, b1, prio = (a.reshape(nk, -1).take(rr, axis=1) for a in (t.off, t.b0, t.b1, t.prio))
+        off, b0, b1, prio = at(t.off, rr), at(t.b0, rr), at(t.b1, rr), at(t.prio, rr)
         ahead = sj + off - si
         a0 = b0 + off
         on_run = sj >= b0
@@ -382,8 +380,8 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
     box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
     ii, jj = pairs if pairs is not None else _same_world_pairs(g.w, g.w, n_worlds)
-    rr = g.r[ii] * len(t.npts) + g.r[jj]  # the route pair: a flat index into the [R, R] tables
-    keep = np.flatnonzero(t.has_zone.reshape(-1).take(rr) & (ii != jj) & claimant[ii])
+    rr = t.pair_index(g.r[ii], g.r[jj])
+    keep = np.flatnonzero(t.by_pair(t.has_zone, rr) & (ii != jj) & claimant[ii])
     ii, jj, rr = ii[keep], jj[keep], rr[keep]
     entry_i, entry_j = entry[ii], entry[jj]
     behind = chains.contains(ii, jj) if chains is not None else None
@@ -391,11 +389,11 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
     contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
     for z in t.zone:
-        ea = z["ea"].reshape(-1).take(rr)
+        ea = t.by_pair(z["ea"], rr)
         mine = np.isfinite(ea) & (ea == entry_i)
         if not mine.any():
             continue
-        b0, b1, eb, prio = (z[k].reshape(-1).take(rr) for k in ("b0", "b1", "eb", "prio"))
+        b0, b1, eb, prio = (t.by_pair(z[k], rr) for k in ("b0", "b1", "eb", "prio"))
         holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
         if behind is not None:
             holds &= ~behind
@@ -659,13 +657,13 @@ class TrafficSim:
         t = self.tab
         idx, act = self._active_group()
         ii, jj = _same_world_pairs(wd, act.w, self.n_worlds)
-        rr, sj = route[ii] * len(t.npts) + act.r[jj], act.s[jj]  # the route pair: a flat index into [R, R] tables
-        near = (sj >= t.spawn_lo.reshape(-1).take(rr)) & (sj <= t.spawn_hi.reshape(-1).take(rr))
+        rr, sj = t.pair_index(route[ii], act.r[jj]), act.s[jj]
+        near = (sj >= t.by_pair(t.spawn_lo, rr)) & (sj <= t.by_pair(t.spawn_hi, rr))
         first = t.cluster_start[route, 0]
         inside = first - CONFLICT_MARGIN - 0.5 * length < v**2 / (2.0 * COMMIT_DECEL)
         fj, rj = sj + 0.5 * act.L[jj], sj - 0.5 * act.L[jj]
         for z in t.zone:
-            ea, eb, b1 = (z[k].reshape(-1).take(rr) for k in ("ea", "eb", "b1"))
+            ea, eb, b1 = (t.by_pair(z[k], rr) for k in ("ea", "eb", "b1"))
             near |= inside[ii] & (ea == first[ii]) & (fj >= eb - CONFLICT_MARGIN - APPROACH_DIST) & (rj <= b1 + CONFLICT_MARGIN)
         blocked = np.zeros(len(wd), dtype=bool)
         np.logical_or.at(blocked, ii, near)
