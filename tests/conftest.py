@@ -52,8 +52,10 @@ def _default_train(scenario: str, out: Path) -> None:
     seed and knobs, per-task demand included), to ``out/train.parquet``."""
     from pipeline.data.maps import load_scenario_map
     from pipeline.params import load_params
-    from pipeline.sim.config import SimConfig
-    from pipeline.sim.simulate import simulate_scenario
+    from pipeline.sim.config import SimConfig, split_rng
+    from pipeline.sim.routes import build_network
+    from pipeline.sim.simulate import simulate_split
+    from pipeline.sim.tables import route_tables
     from pipeline.tasks import PAPER_STREAM
 
     params = ROOT / "params.yaml"
@@ -63,7 +65,10 @@ def _default_train(scenario: str, out: Path) -> None:
     n = section["profiles"]["default"]["train_samples"][short]
     lmap = load_scenario_map(ROOT / "data" / "maps", scenario)
     out.mkdir(parents=True)
-    simulate_scenario(lmap, scenario, n, 1, seed=section["seed"], cfg=cfg)["train"].write_parquet(out / "train.parquet")
+    net = build_network(lmap, scenario)  # the train split alone: simulate_scenario's train table, without its val split
+    train = simulate_split(net, cfg, split_rng(section["seed"], scenario, "train"), n_samples=n,
+                           tables=route_tables(net, cfg))
+    train.write_parquet(out / "train.parquet")
 
 
 @pytest.fixture(scope="session")
@@ -101,11 +106,13 @@ def cluster(tmp_path_factory: pytest.TempPathFactory):
 #: Test files run first and last under pytest-xdist (``--dist loadfile --no-loadscope-reorder``, as in the Makefile,
 #: hands out the files in this order). The Dask sweep module starts at once: its worker builds the shared tiny
 #: repository (a sequential ``dvc repro``, 2-3 min beside the other workers) while the other workers run the unit
-#: tests, then runs the sweep. The other modules on that repository come last, the longest first: by then it is
-#: built, and no worker waits long for it.
+#: tests, then runs the sweep. The other modules on that repository come last: by then it is built, and no worker
+#: waits long for it. The short test_pipeline_e2e comes before test_plugin_e2e: a worker holds the next file while it
+#: runs the last test of its file (:class:`OneAheadFileScheduling`), so test_experiment_e2e's long last test should
+#: hold the short file, and the plug-in test go to the next worker that frees up.
 FIRST_FILES: tuple[str, ...] = ("test_sweep.py",)
-LAST_FILES: tuple[str, ...] = ("test_sweep_faults.py", "test_experiment_e2e.py", "test_plugin_e2e.py",
-                               "test_pipeline_e2e.py")  # 45-58, 37-44, 26-27 and 5 s in make test (2 vCPUs)
+LAST_FILES: tuple[str, ...] = ("test_sweep_faults.py", "test_experiment_e2e.py", "test_pipeline_e2e.py",
+                               "test_plugin_e2e.py")  # 45-78, 37-68, 5 and 26-35 s in make test (2 vCPUs)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -114,3 +121,24 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         return 0 if name in FIRST_FILES else 2 + LAST_FILES.index(name) if name in LAST_FILES else 1
 
     items.sort(key=rank)  # stable: the order within each file and among the others is pytest's
+
+
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: no error under `pytest -p no:xdist`
+def pytest_xdist_make_scheduler(config: pytest.Config, log):  # noqa: ANN201 (xdist's Scheduling protocol)
+    """``--dist loadfile`` with the least look-ahead: :class:`OneAheadFileScheduling`."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class OneAheadFileScheduling(LoadFileScheduling):
+        """xdist's file scheduling, but a worker gets its next file only when it is down to its last test (a worker
+        needs the test after the one it runs, for teardown), not already at its last two: xdist's own rule let the
+        worker of a long test take the last two files of the suite while the other workers ran out of work (a
+        one-worker tail of 50 s, 2 vCPUs)."""
+
+        def _reschedule(self, node) -> None:  # noqa: ANN001
+            if not node.shutting_down and self.workqueue and self._pending_of(self.assigned_work[node]) > 1:
+                return
+            super()._reschedule(node)
+
+    return OneAheadFileScheduling(config, log)

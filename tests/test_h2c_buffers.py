@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from scipy.stats import chisquare
 
 from h2c.buffers import CompletionBuffer, ReservoirBuffer, SeparationBuffer, separation_scores
 
@@ -32,6 +31,7 @@ def test_reservoir_fills_in_order_then_keeps_capacity() -> None:
 
 def test_reservoir_sampling_is_uniform() -> None:
     """After a stream of 20 (batches of 4 cross the capacity 6), each position is held w.p. 6/20."""
+    from scipy.stats import chisquare  # here: scipy.stats takes 1.4 s to import in every test worker
     gen = torch.Generator().manual_seed(1234)
     length, capacity, streams = 20, 6, 1000
     counts = np.zeros(length)
@@ -90,6 +90,7 @@ def test_separation_never_admits_a_gradient_matching_memory() -> None:
 
 def test_separation_replacement_probabilities() -> None:
     """Candidate i w.p. q_i / sum q, replaced w.p. q_i / (q_i + q_j): chi-square over the 5 outcomes."""
+    from scipy.stats import chisquare  # here: scipy.stats takes 1.4 s to import in every test worker
     hand = [0.2, 0.5, 1.0, 1.8]
     q_j = 0.6
     buf = full_buffer(hand, seed=42)

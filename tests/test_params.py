@@ -7,8 +7,6 @@ import shlex
 from pathlib import Path
 
 import pytest
-from dvc.dependency.param import ParamsDependency
-from dvc.repo import Repo
 
 from pipeline.data.samples import PreprocessConfig
 from pipeline.params import (
@@ -38,6 +36,9 @@ SECTIONS = {"data": DataParams, "simulate": SimulateParams, "preprocess": Prepro
 
 def _declared_by_stage() -> dict[str, tuple[str, list[str]]]:
     """DVC's index of dvc.yaml: stage name -> (its command, the params keys it declares)."""
+    from dvc.dependency.param import ParamsDependency  # here: DVC takes 1-2 s to import in every test worker
+    from dvc.repo import Repo
+
     with Repo(str(ROOT)) as repo:
         out = {}
         for stage in repo.index.stages:

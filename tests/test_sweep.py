@@ -16,8 +16,6 @@ from tiny_pipeline import stages_run
 
 from pipeline.tasks import PAPER_STREAM
 
-pytest.importorskip("distributed")
-
 pytestmark = pytest.mark.slow
 
 

@@ -16,8 +16,6 @@ import pytest
 import yaml
 from sweep_cluster import Cluster, copy_without_runs, metrics, pid_alive, run_cmd, stale, sweep_env
 
-pytest.importorskip("distributed")
-
 pytestmark = pytest.mark.slow
 
 
