@@ -46,8 +46,11 @@ def copy_without_runs(repo: Path, name: str, *runs: str) -> Path:
 
 
 def stale(repo: Path) -> set[str]:
-    """The stages ``dvc status`` reports stale in ``repo``."""
-    return set(json.loads(run_cmd(["dvc", "status", "--json"], repo).stdout or "{}"))
+    """The stages ``dvc status`` reports stale in ``repo``: the sweep driver's own reading (DVC's API in this
+    process, a DVC start-up saved per call; test_sweep checks it against the command's answer)."""
+    from pipeline.sweep.stale import stale_names
+
+    return stale_names(repo)
 
 
 def metrics(repo: Path, run: str) -> dict:

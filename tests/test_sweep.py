@@ -39,6 +39,7 @@ def test_sweep_runs_every_stale_run_with_the_sequential_numbers(template: Path, 
     shutil.copytree(sequential, repo, symlinks=True)
     shutil.rmtree(repo / "runs")
     assert stale(repo) == {*RUNS, "reference", "aggregate"}
+    assert set(json.loads(run_cmd(["dvc", "status", "--json"], repo).stdout)) == stale(repo)  # the driver reads DVC's
     swept = run_cmd(["h2c-stage", "sweep", "--address", cluster.address], repo)
     assert "10 of 10 run(s) done" in swept.stdout, swept.stdout
     # every run byte-identical to the sequential one: aggregate's hash of runs/ is unchanged, nothing is stale

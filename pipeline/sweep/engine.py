@@ -38,7 +38,7 @@ from typing import Any
 
 from pipeline.params import Number, Section, load_params, parse_value
 from pipeline.runenv import stage_env
-from pipeline.sweep.stale import StageSpec, SweepError, dvc
+from pipeline.sweep.stale import StageSpec, SweepError, commit
 
 LOG = "sweep.log"
 PIDFILE = "sweep.pid"
@@ -328,20 +328,16 @@ class Driver:
         return s
 
     def _commit(self, specs: list[StageSpec]) -> None:
-        """``dvc commit -f`` of the finished stages: one DVC call for all of them, one each if that fails."""
-        names = [s.name for s in specs]
-        if len(names) > 1 and dvc(["commit", "-f", "-q", *names], self.root, check=False).returncode == 0:
-            for name in names:
-                self.outcomes[name].state = "done"
-                self._event(self.outcomes[name], "done")
-            return
-        for name in names:
+        """``dvc commit -f`` of each finished stage (DVC's API, in the driver: one DVC start-up for all of them)."""
+        try:
+            errors = commit(self.root, [s.name for s in specs])
+        except SweepError as exc:  # DVC could not open the repository: no stage is committed
+            errors = {s.name: str(exc) for s in specs}
+        for name, error in errors.items():
             out = self.outcomes[name]
-            commit = dvc(["commit", "-f", "-q", name], self.root, check=False)
-            if commit.returncode != 0:
+            if error is not None:
                 out.state = "failed"
-                out.error = [f"dvc commit -f {name} failed (exit {commit.returncode})",
-                             *(commit.stderr or commit.stdout).strip().splitlines()[-4:]]
+                out.error = [f"dvc commit -f {name} failed", *error.strip().splitlines()[-4:]]
                 self._event(out, "failed")
             else:
                 out.state = "done"

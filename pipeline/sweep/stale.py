@@ -3,17 +3,18 @@
 The training stages are the stages whose command runs ``pipeline.stages.train`` (``train@…``,
 ``train-extra@…``, ``train-nomem@…`` of dvc.yaml); the upstream stages are the other stages none of
 whose dependencies is (transitively) a training stage (simulate, preprocess, reference: the driver runs
-them first, by ``dvc repro`` of those stages); the rest (aggregate) is left to ``dvc repro``. Staleness is ``dvc status --json``'s answer: no second list of runs.
+them first, by ``dvc repro`` of those stages); the rest (aggregate) is left to ``dvc repro``. Staleness is
+DVC's own status (``Repo.status``, what ``dvc status`` prints): no second list of runs. The driver reads the
+pipeline, its status and commits through DVC's API, in its own process.
 """
 from __future__ import annotations
 
 import contextlib
 import fnmatch
-import json
 import os
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Iterator
 
 TRAIN_MODULE = "pipeline.stages.train"
 
@@ -38,27 +39,57 @@ class StageSpec:
         return words[words.index("--method") + 1] if "--method" in words else self.name
 
 
-def dvc(args: list[str], root: Path, check: bool = True) -> subprocess.CompletedProcess[str]:
-    """Run ``dvc ARGS`` in ``root`` (one DVC operation: the driver never runs two at once)."""
-    proc = subprocess.run(["dvc", *args], cwd=root, capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise SweepError(f"dvc {' '.join(args)} failed (exit {proc.returncode}):\n{(proc.stderr or proc.stdout).strip()}")
-    return proc
+@contextlib.contextmanager
+def open_repo(root: Path, what: str) -> Iterator[Any]:
+    """DVC's ``Repo`` of ``root`` in this process, as ``dvc`` run in ``root`` opens it: one DVC start-up for all the
+    driver's operations, not one per command (1-2 s of CPU each). A DVC error becomes a :class:`SweepError` that
+    names ``what`` and DVC's message."""
+    from dvc.exceptions import DvcException
+    from dvc.repo import Repo
+
+    try:
+        with contextlib.chdir(root), Repo(str(root)) as repo:
+            yield repo
+    except DvcException as exc:
+        causes = [str(exc)] + [str(c) for c in _causes(exc) if str(c)]
+        raise SweepError(f"{what} failed: {': '.join(causes)}") from exc
+
+
+def _causes(exc: BaseException) -> Iterator[BaseException]:
+    while exc.__cause__ is not None:
+        exc = exc.__cause__
+        yield exc
 
 
 def stale_names(root: Path) -> set[str]:
-    """Names of the stages ``dvc status`` reports as changed (or never run)."""
-    out = dvc(["status", "--json"], root).stdout.strip()
-    return set(json.loads(out or "{}"))
+    """Names of the stages ``dvc status`` reports as changed (or never run): DVC's own status, in this process."""
+    from dvc.repo import lock_repo
+
+    with open_repo(root, "dvc status") as repo, lock_repo(repo):  # locked, as `dvc status` locks it
+        return set(repo.status())
+
+
+def commit(root: Path, names: list[str]) -> dict[str, str | None]:
+    """``dvc commit -f NAME`` of each stage, in this process: per name, None when committed, else DVC's error."""
+    from dvc.exceptions import DvcException
+
+    errors: dict[str, str | None] = {}
+    with open_repo(root, "dvc commit") as repo:
+        for name in names:  # each commit takes and releases DVC's lock, as `dvc commit` does per target
+            try:
+                repo.commit(name, force=True)
+                errors[name] = None
+            except DvcException as exc:
+                errors[name] = ": ".join([str(exc)] + [str(c) for c in _causes(exc) if str(c)])
+    return errors
 
 
 def load_stages(root: Path) -> tuple[list[StageSpec], list[str]]:
     """(training stages, upstream stage names) of the pipeline in ``root``, in dvc.yaml order."""
     import networkx as nx
-    from dvc.repo import Repo
 
     root = Path(root).resolve()
-    with contextlib.chdir(root), Repo(str(root)) as repo:  # stage names relative to root's dvc.yaml
+    with open_repo(root, "reading the pipeline (dvc.yaml)") as repo:  # stage names relative to root's dvc.yaml
         index = repo.index
         stages = list(index.stages)
         graph = index.graph  # edges: stage -> the stages it depends on
