@@ -42,14 +42,18 @@ repro: $(STAMP)
 # the end-to-end modules share one tiny repository, built once). One worker more than cores: the suite's end-to-end
 # tests spend part of their time waiting (on DVC's subprocesses, the Dask sweep, the shared repository's lock),
 # and the extra worker fills that time: 286 s against 317 s with one worker per core, 2 vCPUs.
+# Python writes bytecode (__pycache__, git- and DVC-ignored) even where PYTHONDONTWRITEBYTECODE is set: the suite
+# starts about 100 Python processes (stages, DVC, h2c-report), and without it each compiled the project's modules
+# again (0.13 s of a tiny training stage's 3.3 s).
 TEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
+TEST_ENV := env -u PYTHONDONTWRITEBYTECODE
 test: $(STAMP)
-	. $(VENV)/bin/activate && python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+	. $(VENV)/bin/activate && $(TEST_ENV) python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # the edit-test loop: everything but the tests marked slow (DVC repositories, every map simulated); it waits on
 # nothing, so one worker per core and xdist's own order (modules with the most tests first: 64 s against 88 s)
 test-fast: $(STAMP)
-	. $(VENV)/bin/activate && python -m pytest -n auto --dist loadfile -m "not slow"
+	. $(VENV)/bin/activate && $(TEST_ENV) python -m pytest -n auto --dist loadfile -m "not slow"
 
 # the test suite on every Python 3.11-3.13 found (PATH, then pyenv), each in a fresh clone of HEAD; for a
 # maintainer before a release (CI tests 3.11 only: its time limit)

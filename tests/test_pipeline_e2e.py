@@ -3,6 +3,7 @@ tiny repository, tests/tiny_pipeline.py), and their lock."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -94,6 +95,7 @@ def test_bytecode_beside_the_code_changes_no_stage(repo: Path) -> None:
     for cache in [c for d in code for c in (repo / d).rglob("__pycache__")]:  # what the stages' runs wrote
         shutil.rmtree(cache)
     before = run_e2e(["dvc", "status", "--json"], repo).stdout
-    subprocess.run([sys.executable, "-m", "compileall", "-q", *code], cwd=repo, check=True)
+    beside = {k: v for k, v in os.environ.items() if k != "PYTHONPYCACHEPREFIX"}  # a prefix puts it elsewhere
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *code], cwd=repo, check=True, env=beside)
     assert (repo / "h2c" / "__pycache__").is_dir() and (repo / "pipeline" / "train" / "learners" / "__pycache__").is_dir()
     assert run_e2e(["dvc", "status", "--json"], repo).stdout == before
