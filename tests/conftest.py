@@ -52,10 +52,8 @@ def _default_train(scenario: str, out: Path) -> None:
     seed and knobs, per-task demand included), to ``out/train.parquet``."""
     from pipeline.data.maps import load_scenario_map
     from pipeline.params import load_params
-    from pipeline.sim.config import SimConfig, split_rng
-    from pipeline.sim.routes import build_network
-    from pipeline.sim.simulate import simulate_split
-    from pipeline.sim.tables import route_tables
+    from pipeline.sim.config import SimConfig
+    from pipeline.sim.simulate import simulate_scenario
     from pipeline.tasks import PAPER_STREAM
 
     params = ROOT / "params.yaml"
@@ -65,10 +63,8 @@ def _default_train(scenario: str, out: Path) -> None:
     n = section["profiles"]["default"]["train_samples"][short]
     lmap = load_scenario_map(ROOT / "data" / "maps", scenario)
     out.mkdir(parents=True)
-    net = build_network(lmap, scenario)  # the train split alone: simulate_scenario's train table, without its val split
-    train = simulate_split(net, cfg, split_rng(section["seed"], scenario, "train"), n_samples=n,
-                           tables=route_tables(net, cfg))
-    train.write_parquet(out / "train.parquet")
+    # no val split: the stage's train table, without simulating what the tests do not read
+    simulate_scenario(lmap, scenario, n, 0, seed=section["seed"], cfg=cfg)["train"].write_parquet(out / "train.parquet")
 
 
 @pytest.fixture(scope="session")
@@ -133,7 +129,7 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log):  # noqa: ANN201 (xd
     class OneAheadFileScheduling(LoadFileScheduling):
         """xdist's file scheduling, but a worker gets its next file only when it is down to its last test (a worker
         needs the test after the one it runs, for teardown), not already at its last two: xdist's own rule let the
-        worker of a long test take the last two files of the suite while the other workers ran out of work (a
+        worker of a long test take the last three files of the suite while the other workers ran out of work (a
         one-worker tail of 50 s, 2 vCPUs)."""
 
         def _reschedule(self, node) -> None:  # noqa: ANN001

@@ -10,10 +10,8 @@ import pytest
 from pipeline.data.maps import load_scenario_map
 from pipeline.params import load_params
 from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
-from pipeline.sim.config import SimConfig, split_rng
-from pipeline.sim.routes import build_network
-from pipeline.sim.simulate import simulate_split
-from pipeline.sim.tables import route_tables
+from pipeline.sim.config import SimConfig
+from pipeline.sim.simulate import simulate_scenario
 from pipeline.tasks import INTERACTION_SCENARIOS, PAPER_STREAM
 
 MAPS = "data/maps"
@@ -32,8 +30,8 @@ def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_t
     if scenario in PAPER_STREAM.scenarios:
         df = default_train_tracks(scenario)
     else:
-        cfg, net = replace(SimConfig(), warmup_s=section["warmup_s"]), build_network(lmap, scenario)
-        df = simulate_split(net, cfg, split_rng(0, scenario, "train"), n_samples=N_TRAIN, tables=route_tables(net, cfg))
+        cfg = replace(SimConfig(), warmup_s=section["warmup_s"])
+        df = simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]  # no val split: not checked here
     assert df.height and df["case_id"].n_unique() >= 10
     assert overlap_share(df) <= 0.001, overlap_share(df)
     assert yaw_rate_stats(df)["yaw_change_p99"] < 8.0

@@ -199,13 +199,16 @@ def test_speeds_headings_and_finite_differences(sim) -> None:
 def test_deterministic(tmp_path: Path) -> None:
     sc = "DR_DEU_Roundabout_OF"
     lmap = load_scenario_map(MAPS, sc)
+    runs = [simulate_scenario(lmap, sc, 16, 2, seed=seed, cfg=CFG) for seed in (0, 0, 1)]
     blobs = []
-    for seed in (0, 0, 1):
-        tables = simulate_scenario(lmap, sc, 16, 2, seed=seed, cfg=CFG)
-        path = tmp_path / f"{seed}_{len(blobs)}.csv"
+    for k, tables in enumerate(runs):
+        path = tmp_path / f"{k}.csv"
         write_tracks(tables["train"], path, float_precision=3)
         blobs.append(path.read_bytes())
     assert blobs[0] == blobs[1] and blobs[0] != blobs[2]
+    # no val split (the tests that check only training tracks): the same training tracks, and no val table
+    train_only = simulate_scenario(lmap, sc, 16, 0, seed=0, cfg=CFG)
+    assert set(train_only) == {"train"} and train_only["train"].equals(runs[0]["train"])
 
 
 def test_zs0_zs2_directions(default_train_tracks) -> None:

@@ -252,7 +252,8 @@ def simulate_scenario(
     progress: Callable[[str, int], None] | None = None,
     routes: list[dict[str, int]] | None = None,
 ) -> dict[str, pl.DataFrame]:
-    """Train and val track tables of one scenario: ``{"train": df, "val": df}``.
+    """Train and val track tables of one scenario: ``{"train": df, "val": df}``; ``n_val_cases`` 0 simulates no val
+    split (no ``"val"`` table; its route counts are 0), and the train table is the same.
 
     ``progress(split, increment)`` reports samples (train) or cases (val) as they are cut. ``routes``, if given,
     receives the route counter: one record per entry-exit route of the network, ``{"entry": lanelet id, "exit":
@@ -264,8 +265,10 @@ def simulate_scenario(
     out = {}
     counts = {}
     for split, kw in (("train", {"n_samples": n_train_samples}), ("val", {"n_cases": n_val_cases})):
-        cb = (lambda k, sp=split: progress(sp, k)) if progress is not None else None
         counts[split] = np.zeros(len(network.routes), dtype=np.int64)
+        if split == "val" and not n_val_cases:
+            continue
+        cb = (lambda k, sp=split: progress(sp, k)) if progress is not None else None
         out[split] = simulate_split(network, cfg, split_rng(seed, scenario, split), progress=cb, tables=tables,
                                     route_tracks=counts[split], **kw)
     if routes is not None:

@@ -51,14 +51,16 @@ def open_repo(root: Path, what: str) -> Iterator[Any]:
         with contextlib.chdir(root), Repo(str(root)) as repo:
             yield repo
     except DvcException as exc:
-        causes = [str(exc)] + [str(c) for c in _causes(exc) if str(c)]
-        raise SweepError(f"{what} failed: {': '.join(causes)}") from exc
+        raise SweepError(f"{what} failed: {_message(exc)}") from exc
 
 
-def _causes(exc: BaseException) -> Iterator[BaseException]:
+def _message(exc: BaseException) -> str:
+    """``exc``'s message and those of its causes (DVC chains the reason, e.g. a validation error, as the cause)."""
+    parts = [str(exc)]
     while exc.__cause__ is not None:
         exc = exc.__cause__
-        yield exc
+        parts += [str(exc)] if str(exc) else []
+    return ": ".join(parts)
 
 
 def stale_names(root: Path) -> set[str]:
@@ -80,7 +82,7 @@ def commit(root: Path, names: list[str]) -> dict[str, str | None]:
                 repo.commit(name, force=True)
                 errors[name] = None
             except DvcException as exc:
-                errors[name] = ": ".join([str(exc)] + [str(c) for c in _causes(exc) if str(c)])
+                errors[name] = _message(exc)
     return errors
 
 
