@@ -8,7 +8,7 @@ other), with the params of this checkout. Prints per scenario and simulator: wal
 not), the share of training frames with two overlapping car footprints (oriented boxes at 90 %),
 the yaw rate's p99 and the p99 of its change per frame, the share of the routing graph's
 entry-exit lanelets that carry traffic, the share of steps braking at 4 and at 5.5 m/s^2 or more, and
-the smallest share of a wide lanelet's room that the cars spread over (:mod:`pipeline.sim.quality`),
+the smallest and the median share of a wide lanelet's room that the cars spread over (:mod:`pipeline.sim.quality`),
 then the total time ratio.
 The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
 
@@ -25,6 +25,7 @@ import tempfile
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -90,6 +91,7 @@ def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
         "brake4": braking[4.0],
         "brake55": braking[5.5],
         "spread_min": min(spread) if spread else float("nan"),
+        "spread_median": float(np.median(spread)) if spread else float("nan"),
     }
 
 
@@ -115,7 +117,7 @@ def main(
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
     columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4", "brake≥4 %", "brake≥5.5 %",
-               "spread min")
+               "spread min", "spread median")
     table = Table("task", *[f"{label} {col}" for label, _ in sims for col in columns])
     totals = {label: 0.0 for label, _ in sims}
     with tempfile.TemporaryDirectory() as tmp:
@@ -134,7 +136,7 @@ def main(
                 q = _quality(out, maps_dir, t.scenario)
                 cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",
                           f"{100 * q['coverage']:.0f}", f"{100 * q['stopped'][0]:.0f}→{100 * q['stopped'][3]:.0f}",
-                          f"{100 * q['brake4']:.2f}", f"{100 * q['brake55']:.2f}", f"{q['spread_min']:.2f}"]
+                          f"{100 * q['brake4']:.2f}", f"{100 * q['brake55']:.2f}", f"{q['spread_min']:.2f}", f"{q['spread_median']:.2f}"]
             table.add_row(t.short, *cells)
             console.print(f"{t.short} done", highlight=False)
     console.print(table)
