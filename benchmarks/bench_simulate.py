@@ -30,6 +30,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pipeline.errors import InputError, clean_errors
 from pipeline.params import get, load_params
 from pipeline.sim.config import STAGE_KEYS
 from pipeline.tasks import PAPER_STREAM
@@ -95,6 +96,7 @@ def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
     }
 
 
+@clean_errors
 def main(
     base: Optional[Path] = typer.Option(None, "--base", help="Checkout of the old simulator to compare with."),
     profile: str = typer.Option("default", "--profile", help="simulate.profiles entry."),
@@ -113,6 +115,10 @@ def main(
     counts = get(p, f"simulate.profiles.{profile}")
     seed = int(get(p, "simulate.seed"))
     maps_dir = (ROOT / get(p, "data.maps_dir")).resolve()
+    known = [t.short for t in PAPER_STREAM.tasks]
+    unknown = [name for name in only or [] if name not in known]
+    if unknown:
+        raise InputError(f"--only: unknown task {', '.join(unknown)}; expected task short names: {', '.join(known)}")
     tasks = [t for t in PAPER_STREAM.tasks if not only or t.short in only]
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
