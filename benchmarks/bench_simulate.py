@@ -32,7 +32,7 @@ from rich.table import Table
 
 from pipeline.errors import InputError, clean_errors
 from pipeline.params import get, load_params
-from pipeline.sim.config import STAGE_KEYS
+from pipeline.sim.config import PER_TASK, STAGE_KEYS
 from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -133,10 +133,9 @@ def main(
             for label, checkout in sims:
                 out = root / label
                 n = (int(counts["train_samples"][t.short]), int(counts["val_cases"][t.short]))
-                # Per-scenario demand resolved here, so a checkout whose config takes one number runs too.
+                # Per-task knobs (demand, merge zone) resolved here, so a checkout whose config takes one number runs too.
                 mine = sections[label]
-                rate = mine.get("arrival_rate")
-                own = {**mine, "arrival_rate": rate[t.short]} if isinstance(rate, dict) else mine
+                own = {**mine, **{k: mine[k][t.short] for k in PER_TASK if isinstance(mine.get(k), dict)}}
                 seconds = _run(checkout, maps_dir, t.scenario, n, seed, own, out)
                 totals[label] += seconds
                 q = _quality(out, maps_dir, t.scenario)

@@ -514,15 +514,16 @@ def test_arrival_rate_must_be_positive(value) -> None:
         SimConfig.from_params({"arrival_rate": value})
 
 
-def test_arrival_rate_per_task_is_checked() -> None:
+@pytest.mark.parametrize("knob, low", [("arrival_rate", r"> 0"), ("merge_zone", r">= 0")])
+def test_per_task_knob_is_checked(knob: str, low: str) -> None:
     rates = {"MA": 0.05, "FT": 0.06}
-    assert SimConfig.from_params({"arrival_rate": rates}, task="FT").arrival_rate == 0.06
-    with pytest.raises(ParamsError, match=r"simulate.arrival_rate has no entry for task GL; expected a number per task"):
-        SimConfig.from_params({"arrival_rate": rates}, task="GL")
-    with pytest.raises(ParamsError, match=r"simulate.arrival_rate.MA is 0; expected a number > 0"):
-        SimConfig.from_params({"arrival_rate": {**rates, "MA": 0}}, task="MA")
-    # a rate of a task outside the stream is kept but not read (a shortened or reordered stream keeps its params)
-    assert SimConfig.from_params({"arrival_rate": {**rates, "XX": 0.1}}, task="MA").arrival_rate == 0.05
+    assert getattr(SimConfig.from_params({knob: rates}, task="FT"), knob) == 0.06
+    with pytest.raises(ParamsError, match=rf"simulate.{knob} has no entry for task GL; expected a number per task"):
+        SimConfig.from_params({knob: rates}, task="GL")
+    with pytest.raises(ParamsError, match=rf"simulate.{knob}.MA is -1; expected a number {low}"):
+        SimConfig.from_params({knob: {**rates, "MA": -1}}, task="MA")
+    # a value of a task outside the stream is kept but not read (a shortened or reordered stream keeps its params)
+    assert getattr(SimConfig.from_params({knob: {**rates, "XX": 0.1}}, task="MA"), knob) == 0.05
 
 
 def test_simulate_seed_must_be_an_integer(tmp_path: Path) -> None:

@@ -72,8 +72,9 @@ class SimConfig:
         """Config from the ``simulate`` params section (keys named like the fields, checked by :class:`SimKnobs`;
         the stage's own keys, :data:`STAGE_KEYS`, are not read here); omitted knobs keep their defaults.
 
-        ``arrival_rate`` may be one number or a mapping from task short name (``MA``, ``FT``, ...) to a
-        number (per-scenario demand); a mapping needs ``task``, the short name of the scenario simulated."""
+        ``arrival_rate`` and ``merge_zone`` (:data:`PER_TASK`) may be one number or a mapping from task short name
+        (``MA``, ``FT``, ...) to a number (per-scenario demand, per-scenario view of a merge); a mapping needs
+        ``task``, the short name of the scenario simulated."""
         if not isinstance(section, dict):
             raise ParamsError(f"{source}: simulate is {clip(section)}; expected a mapping")
         knobs = parse_value(SimKnobs, {k: v for k, v in section.items() if k not in STAGE_KEYS}, "simulate", source)
@@ -82,14 +83,15 @@ class SimConfig:
     @classmethod
     def from_knobs(cls, knobs: Any, source: str = "params.yaml", task: str | None = None) -> SimConfig:
         """Config from checked knobs (a :class:`SimKnobs`, or the :class:`SimulateParams` it is part of); omitted
-        knobs keep their defaults, a per-task ``arrival_rate`` is resolved for ``task``."""
+        knobs keep their defaults, a per-task knob (:data:`PER_TASK`) is resolved for ``task``."""
         kw = {name: getattr(knobs, name) for name in SimKnobs.model_fields if getattr(knobs, name) is not None}
-        if isinstance(kw.get("arrival_rate"), dict):
-            rates = kw["arrival_rate"]
-            if task is None or task not in rates:
-                raise ParamsError(f"{source}: simulate.arrival_rate has no entry for task {task}; expected a number per "
-                                  f"task of the stream (it has: {', '.join(map(str, rates))})")
-            kw["arrival_rate"] = rates[task]
+        for name in PER_TASK:
+            if isinstance(kw.get(name), dict):
+                per_task = kw[name]
+                if task is None or task not in per_task:
+                    raise ParamsError(f"{source}: simulate.{name} has no entry for task {task}; expected a number per "
+                                      f"task of the stream (it has: {', '.join(map(str, per_task))})")
+                kw[name] = per_task[task]
         return cls(**kw)
 
 
@@ -130,15 +132,19 @@ def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
     return pair
 
 
+#: Knobs that params may also give per task (a mapping from task short name to a number).
+PER_TASK: tuple[str, ...] = ("arrival_rate", "merge_zone")
+
+
 def _knob_type(f: Any) -> Any:
     """A :class:`SimConfig` field's type in params: its range (:data:`_RANGES`); a pair for a tuple field
-    (ordered, but for the mean and std of ``desired_speed_factor``); ``arrival_rate`` also per task."""
+    (ordered, but for the mean and std of ``desired_speed_factor``); the :data:`PER_TASK` knobs also per task."""
     low, high, low_open = _RANGES[f.name]
     scalar = Number(integer=type(f.default) is int, low=low, high=high, low_open=low_open)
     if isinstance(f.default, tuple):
         pair = Annotated[tuple[scalar, scalar], BeforeValidator(_pair)]
         return pair if f.name == "desired_speed_factor" else Annotated[pair, AfterValidator(_ordered)]
-    if f.name == "arrival_rate":
+    if f.name in PER_TASK:
         return scalar | dict[str, scalar]
     return scalar
 
