@@ -32,8 +32,8 @@ simulate:
   warmup_s: 40.0            # simulated time before the first case (s)
   max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
   # converging vehicles interact within this distance of a shared lanelet (m): 100 m, so that the second of two
-  # converging cars slows gently; 50 m at MA and FT, where 100 m lets footprints overlap (README, "Limits")
-  merge_zone: {MA: 50.0, FT: 50.0, LN: 100.0, ZS2: 100.0, OF: 100.0, EP0: 100.0, GL: 100.0, ZS0: 100.0}
+  # converging cars slows gently; 50 m at MA, FT and OF (README, "Limits")
+  merge_zone: {MA: 50.0, FT: 50.0, LN: 100.0, ZS2: 100.0, OF: 50.0, EP0: 100.0, GL: 100.0, ZS0: 100.0}
   accept_gap: 3.0           # yielding vehicles wait while a priority vehicle is this close in time (s)
   stop_dwell: 1.0           # standstill at an all-way-stop line (s)
   profiles:
