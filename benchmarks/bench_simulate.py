@@ -14,6 +14,7 @@ The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
 
     python benchmarks/bench_simulate.py --base /tmp/sim-base --base-own-params
     python benchmarks/bench_simulate.py --only GL --only FT
+    for s in 1 2; do python benchmarks/bench_simulate.py --seed $s; done  # other seeds than the data's
 """
 from __future__ import annotations
 
@@ -103,6 +104,8 @@ def main(
     only: Optional[list[str]] = typer.Option(None, "--only", help="Task short names (default: all)."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the CSVs under this folder."),
     params: Path = typer.Option(ROOT / "params.yaml", "--params", help="Parameters file."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Simulation seed (default: params simulate.seed; the "
+                                       "committed data and the tests use that one only)."),
     base_own_params: bool = typer.Option(
         False, "--base-own-params", help="Run the --base checkout with the simulator knobs of its own params.yaml."
     ),
@@ -113,7 +116,7 @@ def main(
     section = knobs(p)
     sections = {"new": section, "old": knobs(load_params(base / "params.yaml")) if base and base_own_params else section}
     counts = get(p, f"simulate.profiles.{profile}")
-    seed = int(get(p, "simulate.seed"))
+    seed = int(get(p, "simulate.seed")) if seed is None else seed
     maps_dir = (ROOT / get(p, "data.maps_dir")).resolve()
     known = [t.short for t in PAPER_STREAM.tasks]
     unknown = [name for name in only or [] if name not in known]
