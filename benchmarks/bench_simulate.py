@@ -33,7 +33,7 @@ from rich.table import Table
 
 from pipeline.errors import InputError, clean_errors
 from pipeline.params import get, load_params
-from pipeline.sim.config import PER_TASK, STAGE_KEYS
+from pipeline.sim.config import PER_TASK, STAGE_KEYS, SimConfig
 from pipeline.tasks import PAPER_STREAM
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,6 +123,9 @@ def main(
     if unknown:
         raise InputError(f"--only: unknown task {', '.join(unknown)}; expected task short names: {', '.join(known)}")
     tasks = [t for t in PAPER_STREAM.tasks if not only or t.short in only]
+    for t in tasks:  # this checkout's knobs, checked as the simulate stage checks them (a per-task one per task too)
+        SimConfig.from_params(get(p, "simulate"), str(params), t.short)
+    sources = {"new": str(params), "old": str(base / "params.yaml") if base and base_own_params else str(params)}
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
     columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4", "brake≥4 %", "brake≥5.5 %",
@@ -138,7 +141,12 @@ def main(
                 n = (int(counts["train_samples"][t.short]), int(counts["val_cases"][t.short]))
                 # Per-task knobs (demand, merge zone) resolved here, so a checkout whose config takes one number runs too.
                 mine = sections[label]
-                own = {**mine, **{k: mine[k][t.short] for k in PER_TASK if isinstance(mine.get(k), dict)}}
+                per_task = [k for k in PER_TASK if isinstance(mine.get(k), dict)]
+                missing = [k for k in per_task if t.short not in mine[k]]
+                if missing:  # only the --base checkout's own params can get here: this checkout's are checked above
+                    raise InputError(f"{sources[label]}: simulate.{missing[0]} has no entry for task {t.short}; "
+                                     "expected a number per task of the stream")
+                own = {**mine, **{k: mine[k][t.short] for k in per_task}}
                 seconds = _run(checkout, maps_dir, t.scenario, n, seed, own, out)
                 totals[label] += seconds
                 q = _quality(out, maps_dir, t.scenario)
