@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.data.maps import load_scenario_map
-from pipeline.sim.config import DT, SimConfig, split_rng
+from pipeline.sim.config import DT, EMERGENCY_DECEL, SimConfig, split_rng
 from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet_paths, lateral_room, vehicle_rules
 from pipeline.sim.simulate import simulate_scenario, simulate_split
 from pipeline.sim.tables import route_tables
@@ -251,8 +251,9 @@ def test_leader_cycle_breakers_frees_exactly_the_oldest_car_of_each_cycle() -> N
 
 def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_gap(monkeypatch) -> None:
     """Two moving cars made each other's leader with no room to the hard no-overlap limit (a leader cycle of
-    projections at a merge): the older one drives on, the other stays put. With the hard limit kept for the freed
-    car too, both stood (GL, seed 3: a world at 96 % standing after 22 min)."""
+    projections at a merge): the older one drives on, the other brakes as hard as a car can (EMERGENCY_DECEL: the
+    limit appeared at once). With the hard limit kept for the freed car too, both stood (GL, seed 3: a world at
+    96 % standing after 22 min)."""
     from pipeline.sim import traffic
 
     scenario = "DR_CHN_Merging_ZS2"
@@ -276,8 +277,12 @@ def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_ga
         return np.full(n, 8.0), f.v.copy(), hard, np.zeros(n, dtype=bool), lead
 
     monkeypatch.setattr(traffic, "leaders", cycle_of_two)
-    before = sim.veh.s[pair].copy()
+    before, v_before = sim.veh.s[pair].copy(), sim.veh.v[pair].copy()
     sim.step()
     moved = sim.veh.s[pair] - before
     oldest = int(np.argmin(sim.veh.vid[pair]))
-    assert moved[oldest] > 0.1 and moved[1 - oldest] == 0.0, (moved, sim.veh.vid[pair])
+    held = 1 - oldest
+    v_held = max(v_before[held] - EMERGENCY_DECEL * DT, 0.0)
+    assert sim.veh.v[pair[held]] == pytest.approx(v_held)
+    assert moved[held] == pytest.approx(0.5 * (v_before[held] + v_held) * DT)
+    assert moved[oldest] > moved[held] + 0.05 and sim.veh.v[pair[oldest]] > v_held + 0.5, (moved, sim.veh.vid[pair])

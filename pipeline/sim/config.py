@@ -27,6 +27,7 @@ QUEUE_GAP = 2.0  #: a vehicle this close (m, bumper gap beyond s0) behind a slow
 BOX_LEADER_SPEED = 5.0  #: a leader slower than this (m/s) beyond a conflict cluster blocks its entry
 SPAWN_REACH = 6.5  #: a newcomer waits while a car of another route is this close (m) to its start point
 SHARED_TOL = 3.0  #: samples of two routes this close (m) to the same place of a shared run are not in conflict
+EMERGENCY_DECEL = 8.0  #: no car brakes harder than this (m/s^2, about 0.8 g: full braking on a dry road)
 COMMIT_DECEL = 5.0  #: a vehicle that would need more than this to stop before a zone goes on (m/s^2)
 LATERAL_CLEARANCE = 0.2  #: a driver's own lateral line keeps the car's side this far (m) inside the lanelet bounds
 ROOM_SOFTNESS = 0.3  #: where a lateral line's room runs out, it is rounded off over about this much (m)

@@ -8,9 +8,9 @@ import numpy as np
 
 from pipeline.sim.routes import RoadNetwork
 from pipeline.sim.config import (
-    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, COOLNESS, DT, LATERAL_CLEARANCE,
-    MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS, SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN,
-    WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
+    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, COOLNESS, DT, EMERGENCY_DECEL,
+    LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS, SPAWN_RETRY_S, STOP_LINE_GAP,
+    WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
 )
 from pipeline.sim.geometry import boxes_overlap
 from pipeline.sim.tables import RouteTables, route_tables
@@ -547,11 +547,14 @@ class TrafficSim:
             v_new = np.clip(v + acc * DT, 0.0, env)
             ds = 0.5 * (v + v_new) * DT
             # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
-            # the shared lanelets, never past the stop line.
+            # the shared lanelets, never past the stop line; but no car brakes harder than EMERGENCY_DECEL (a
+            # limit that appears at once, too close to stop for, is approached braking at that).
             hard = np.minimum(np.maximum(hard_gap - 0.3, 0.0), np.where(np.isfinite(stop_gap), np.maximum(stop_gap, 0.0), np.inf))
+            v_min = np.maximum(v - EMERGENCY_DECEL * DT, 0.0)
+            ds_min = np.where(v_min > 0.0, 0.5 * (v + v_min) * DT, v**2 / (2.0 * EMERGENCY_DECEL))
             clamp = ds > hard
-            ds = np.where(clamp, hard, ds)
-            v_new = np.where(clamp, np.clip(2.0 * ds / DT - v, 0.0, v_new), v_new)
+            ds = np.where(clamp, np.minimum(np.maximum(hard, ds_min), ds), ds)
+            v_new = np.where(clamp, np.clip(2.0 * ds / DT - v, v_min, v_new), v_new)
             # All-way stops: standing still close to the line for stop_dwell releases it.
             at_line = np.isfinite(stop_gap) & (stop_gap < STOP_LINE_GAP + 1.0) & (v_new < 0.2)
             timer = np.where(at_line, self.veh.stop_timer[idx] + DT, self.veh.stop_timer[idx])
