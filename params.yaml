@@ -28,7 +28,7 @@ simulate:
   # Simulator knobs (pipeline.sim.simulate.SimConfig; omitted ones keep their defaults there).
   # Poisson arrivals per entry lanelet (1/s), per task: below the capacity of each junction under the
   # simulator's yielding rules (one number for all tasks works too).
-  arrival_rate: {MA: 0.05, FT: 0.06, LN: 0.08, ZS2: 0.12, OF: 0.10, EP0: 0.06, GL: 0.05, ZS0: 0.12}
+  arrival_rate: {MA: 0.045, FT: 0.06, LN: 0.08, ZS2: 0.12, OF: 0.10, EP0: 0.06, GL: 0.05, ZS0: 0.12}
   warmup_s: 40.0            # simulated time before the first case (s)
   max_lateral_accel: 2.5    # curvature speed cap (m/s^2)
   # converging vehicles interact within this distance of a shared lanelet (m): 100 m, so that the second of two

@@ -75,12 +75,14 @@ def test_footprint_watch_makes_the_car_behind_yield() -> None:
 @pytest.mark.slow
 def test_route_deck_drives_every_route_of_an_entry_in_turn() -> None:
     """Every route of an entry is dealt once before any is dealt again (per world): over the arrivals of a run the
-    number of vehicles per route of one entry differs by at most one, plus the one still pending."""
+    number of vehicles per route of one entry differs by at most one, plus the one still pending. At twice
+    params.yaml's demand (0.1 arrivals/s per entry) for 400 s: six times it (0.3) runs MA's all-way stop so far
+    above capacity that an entry can stand blocked for minutes, and then no route of it is dealt at all."""
     sc = "DR_USA_Intersection_MA"
     net = build_network(load_scenario_map(MAPS, sc), sc)
-    sim = TrafficSim(net, replace(SimConfig(), arrival_rate=0.3), split_rng(0, sc, "train"), n_worlds=3)
+    sim = TrafficSim(net, replace(SimConfig(), arrival_rate=0.1), split_rng(0, sc, "train"), n_worlds=3)
     seen: dict[int, int] = {}
-    for _ in range(int(200 / DT)):
+    for _ in range(int(400 / DT)):
         sim.step()
         for slot in np.flatnonzero(sim.veh.active):
             seen.setdefault(int(sim.veh.vid[slot]), int(slot // sim.cap) * 10_000 + int(sim.veh.route[slot]))
@@ -264,7 +266,7 @@ def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_ga
         sim.step()
     pair = np.flatnonzero(sim.veh.active & (sim.veh.v > 3.0))[:2]
 
-    def cycle_of_two(tab, cfg, n_worlds, f, c, pairs=None):
+    def cycle_of_two(tab, cfg, n_worlds, f, c, pairs=None, frame=None):
         n = len(f.s)
         lead = np.full(n, -1, dtype=np.int64)
         if f is not c or n < 2:  # a newcomer's check: nothing ahead
@@ -286,3 +288,34 @@ def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_ga
     assert sim.veh.v[pair[held]] == pytest.approx(v_held)
     assert moved[held] == pytest.approx(0.5 * (v_before[held] + v_held) * DT)
     assert moved[oldest] > moved[held] + 0.05 and sim.veh.v[pair[oldest]] > v_held + 0.5, (moved, sim.veh.vid[pair])
+
+
+def test_cluster_spans_join_the_clusters_a_car_cannot_stand_between() -> None:
+    """Clusters 0-10, 14-20, 40-50 and 56-60 m of one route (free stretches 4, 20 and 6 m): a car needing 5 m to
+    stand (7 m with the 1 m margins) enters clusters 0 and 1 as one span, cluster 2 and 3 as another; one needing
+    3 m (5 m) stands between 2 and 3 but not between 0 and 1; a car at cluster 1 or 3 is inside its span."""
+    from types import SimpleNamespace
+
+    from pipeline.sim.traffic import cluster_spans
+
+    start = np.array([[0.0, 14.0, 40.0, 56.0, np.inf]])
+    end = np.array([[10.0, 20.0, 50.0, 60.0, np.inf]])
+    gap = np.array([[4.0, 20.0, 6.0, np.inf, np.inf]])
+    tab = SimpleNamespace(cluster_start=start, cluster_end=end, cluster_gap=gap)
+    route = np.zeros(8, dtype=np.int64)
+    c = np.array([0, 1, 2, 3, 0, 1, 2, 3])
+    need = np.array([5.0] * 4 + [3.0] * 4)
+    last, inside = cluster_spans(tab, route, c, need)
+    assert last.tolist() == [1, 1, 3, 3, 1, 1, 2, 3]
+    assert inside.tolist() == [False, True, False, True, False, True, False, False]
+
+
+@pytest.mark.slow
+def test_neighbour_bounds_inside_the_path_do_not_limit_the_room() -> None:
+    """On FT's ring (one lanelet 14-18 m wide), the bounds of the entries and exits reach into the route's own
+    lanelets; they are no limit there, so a driver's line has metres of room at the median sample (left + right;
+    0.31 m when they counted)."""
+    sc = "DR_USA_Roundabout_FT"
+    net = build_network(load_scenario_map(MAPS, sc), sc)
+    room = np.concatenate([r.room_left + r.room_right for r in net.routes])
+    assert np.median(room) > 3.0, np.median(room)

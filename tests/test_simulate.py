@@ -131,8 +131,8 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str, monkey
     t = sim.tab
     found: dict[str, np.ndarray] = {}
 
-    def recording(tab, cfg, n_worlds, f, c, pairs=None):  # the step's own leader search, seen from outside
-        out = leaders(tab, cfg, n_worlds, f, c, pairs)
+    def recording(tab, cfg, n_worlds, f, c, pairs=None, frame=None):  # the step's own leader search, seen from outside
+        out = leaders(tab, cfg, n_worlds, f, c, pairs, frame)
         if f is c:
             found["gap"] = out[0]
         return out

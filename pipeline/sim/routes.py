@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import lanelet2
 import numpy as np
 from lanelet2.routing import RelationType
+from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 from scipy.interpolate import BSpline
 from scipy.linalg import solve_banded
@@ -199,7 +200,7 @@ class BoundSamples:
         return self._samples[key]
 
 
-def _moving_average(a: np.ndarray, half: int) -> np.ndarray:
+def moving_average(a: np.ndarray, half: int) -> np.ndarray:
     """Centred moving average along axis 0 with edge padding (keeps the ends in place)."""
     if half <= 0 or len(a) < 3:
         return a.copy()
@@ -209,6 +210,17 @@ def _moving_average(a: np.ndarray, half: int) -> np.ndarray:
     c = np.cumsum(ap, axis=0)
     c = np.concatenate([np.zeros((1,) + a.shape[1:]), c], axis=0)
     return (c[k:] - c[:-k]) / k
+
+
+#: half window (m) of the heading average that lateral offsets are taken normal to
+OFFSET_SMOOTHING = 3.0
+
+
+def smooth_heading(heading: np.ndarray) -> np.ndarray:
+    """``heading`` (rad, one per ``DS`` m) averaged as unit vectors over +-:data:`OFFSET_SMOOTHING` m: a car's
+    lateral offset is taken along its normal."""
+    u = moving_average(np.column_stack([np.cos(heading), np.sin(heading)]), int(round(OFFSET_SMOOTHING / DS)))
+    return np.arctan2(u[:, 1], u[:, 0])
 
 
 class _Track:
@@ -333,7 +345,7 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     room = np.clip(np.minimum(room_to_bound - VEHICLE_HALF_WIDTH - CUT_CLEARANCE, CUT_MAX), 0.0, None)
     # The room shrinks smoothly (a minimum filter, then averaging) so the clipped offset stays smooth.
     room = _shrink_smoothly(room)
-    return _moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
+    return moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
 
 
 def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1) -> np.ndarray:
@@ -345,7 +357,7 @@ def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1)
     padded = np.pad(room, half, mode="edge")
     low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
     for _ in range(passes):
-        low = _moving_average(low, half // passes)
+        low = moving_average(low, half // passes)
     return low
 
 
@@ -353,7 +365,8 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
                  graph: lanelet2.routing.RoutingGraph, bounds: BoundSamples | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Distance (m) from each sample of ``line`` (every ``DS`` m, headings in rad) to the nearest point on its left
     and on its right of the bounds of the path's lanelets and of the lanelets that merge into or diverge from the
-    path (their traffic drives alongside), shrunk smoothly (:func:`_shrink_smoothly`). On a lane change the line
+    path (their traffic drives alongside; their bound points inside the path's own lanelets are no limit), shrunk
+    smoothly (:func:`_shrink_smoothly`). On a lane change the line
     crosses a bound, so the room there falls to about zero and drivers return to the line. ``bounds``: the
     network's resampled bounds, if shared."""
     if len(line) < 5:
@@ -361,14 +374,25 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
     ids = {ll.id for ll in path}
     beside = {p.id: p for nxt in path[1:] for p in graph.previous(nxt) if p.id not in ids}
     beside |= {f.id: f for ll in path[:-1] for f in graph.following(ll) if f.id not in ids}
-    normal = np.column_stack([-np.sin(heading), np.cos(heading)])
+    # The side of a bound point: along the normal that lateral offsets take (:func:`smooth_heading`), so that one
+    # sharp kink of the driving line does not swap the sides of the points beside it.
+    smooth = smooth_heading(heading)
+    normal = np.column_stack([-np.sin(smooth), np.cos(smooth)])
     bounds = BoundSamples() if bounds is None else bounds
+    if beside:
+        # A neighbour's bound points that lie inside the path's own lanelets (an entry's bounds reaching into a
+        # ring, a merging lane's across the lanelet it joins) are no limit: that area is the path's own road.
+        pts = np.concatenate([bounds(b) for ll in beside.values() for b in (ll.leftBound, ll.rightBound)])
+        inside = np.zeros(len(pts), dtype=bool)
+        for ll in path:
+            outline = np.concatenate([bounds(ll.leftBound), bounds(ll.rightBound)[::-1]])
+            inside |= MplPath(outline).contains_points(pts)
+        pts = pts[~inside]
     out = []
     for side, sign in (("leftBound", 1.0), ("rightBound", -1.0)):
         own = np.concatenate([bounds(getattr(ll, side)) for ll in path])
         dist, _ = cKDTree(own).query(line)
-        if beside:
-            pts = np.concatenate([bounds(b) for ll in beside.values() for b in (ll.leftBound, ll.rightBound)])
+        if beside and len(pts):
             d, j = cKDTree(pts).query(line)
             on_side = sign * ((pts[j] - line) * normal).sum(axis=1) > 0.0
             dist = np.where(on_side, np.minimum(dist, d), dist)
@@ -458,9 +482,9 @@ def build_route(
     line = line[:npts]
     tangent = np.gradient(line, axis=0)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
-    heading = _moving_average(heading, 2)
+    heading = moving_average(heading, 2)
     curv = np.gradient(heading) / DS
-    curv = _moving_average(curv, int(round(CURVATURE_SMOOTH_HALF_WIDTH / DS)))
+    curv = moving_average(curv, int(round(CURVATURE_SMOOTH_HALF_WIDTH / DS)))
     ranges = tuple(
         (lid, s_of_par(a), s_of_par(b)) for t in tracks for (lid, a, b) in t.ranges
     )

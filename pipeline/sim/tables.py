@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.sim.routes import DS, RoadNetwork, Route, speed_cap
+from pipeline.sim.routes import DS, RoadNetwork, Route, smooth_heading, speed_cap
 from pipeline.sim.config import (
     CONFLICT_CLUSTER_GAP, CONFLICT_DIST, CONVERGE_DIST, LATERAL_CLEARANCE, RING_ENTRY_ZONE, SHARED_TOL, SPAWN_REACH,
     SimConfig,
@@ -38,8 +38,12 @@ class RouteTables:
         self.y = np.concatenate([r.xy[:, 1] for r in routes])
         self.heading = np.concatenate([r.heading for r in routes])
         self.curv = np.concatenate([r.curvature for r in routes])
-        #: curvature of the driving line as sampled (1/m, unsmoothed): the offset path's velocity
-        self.line_curv = np.concatenate([np.gradient(r.heading) / DS if len(r.heading) > 1 else np.zeros(len(r.heading)) for r in routes])
+        #: cos, sin of the heading averaged over +-3 m (:func:`~pipeline.sim.routes.smooth_heading`), whose normal a
+        #: car's lateral offset is taken along, and its curvature (1/m): a car metres off the line does not turn the
+        #: line's curvature noise into speed noise (braking) and yaw jitter
+        smooth = [smooth_heading(r.heading) for r in routes]
+        self.offset_cos, self.offset_sin = np.cos(np.concatenate(smooth)), np.sin(np.concatenate(smooth))
+        self.offset_curv = np.concatenate([_slope(np.unwrap(h)) for h in smooth])
         self.cut = np.concatenate([r.cut for r in routes])
         self.cut_slope = np.concatenate([_slope(r.cut) for r in routes])
         #: room (m) from the driving line to the left / right lanelet bounds, and its slope along the route
@@ -61,6 +65,11 @@ class RouteTables:
         zone, self.cluster_start, self.cluster_end, self.cluster_ring = _conflict_tables(
             routes, pair, yields, conflicts, ring, RING_ENTRY_ZONE, reach
         )
+        #: [R, C] free stretch (m) between cluster c and cluster c + 1 of a route (+inf after the last): a car that
+        #: cannot stand in it enters the two as one span (:func:`pipeline.sim.traffic.cluster_spans`)
+        self.cluster_gap = np.full(self.cluster_start.shape, np.inf)
+        both = np.isfinite(self.cluster_start[:, 1:])
+        self.cluster_gap[:, :-1][both] = self.cluster_start[:, 1:][both] - self.cluster_end[:, :-1][both]
         # Per zone z: [R, R] arrays (see _conflict_tables), and the route pairs with any zone.
         self.zone = [{name: np.ascontiguousarray(arr[:, :, z]) for name, arr in zone.items()} for z in range(zone["a0"].shape[2])]
         self.has_zone = np.isfinite(zone["a0"]).any(axis=2)

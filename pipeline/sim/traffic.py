@@ -8,9 +8,9 @@ import numpy as np
 
 from pipeline.sim.routes import RoadNetwork
 from pipeline.sim.config import (
-    APPROACH_DIST, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED, COOLNESS, DT, EMERGENCY_DECEL,
-    LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS, SPAWN_RETRY_S, STOP_LINE_GAP,
-    WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
+    APPROACH_DIST, BESIDE_CLEARANCE, BESIDE_RANGE, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED,
+    COOLNESS, DT, EMERGENCY_DECEL, LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS,
+    SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
 )
 from pipeline.sim.geometry import boxes_overlap
 from pipeline.sim.tables import RouteTables, route_tables
@@ -117,10 +117,15 @@ def _same_world_pairs(fw: np.ndarray, cw: np.ndarray, n_worlds: int) -> tuple[np
 
 
 def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c: VehicleGroup,
-            pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                                         np.ndarray]:
+            pairs: tuple[np.ndarray, np.ndarray] | None = None,
+            frame: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
     """Leader of each follower in ``f`` among the candidates ``c`` (same world only; ``pairs``: their
-    :func:`_same_world_pairs`, when the caller has them).
+    :func:`_same_world_pairs`, when the caller has them). ``frame``: where ``f`` is ``c``, their
+    :meth:`TrafficSim.snapshot` (x, y, psi, width per vehicle), so that a leader *beside* the follower (a bumper
+    gap along the route under :data:`BESIDE_RANGE` m, sideways clear of it by :data:`BESIDE_CLEARANCE` m: two cars
+    on different lines of one wide lanelet) is left to the IDM and the footprint watch rather than to the hard
+    limit, which would stop the follower within one step.
 
     Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
     leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
@@ -168,6 +173,14 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
         real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
         d_hard = np.min(np.where(ok & real, ahead - hi - hj, np.inf), axis=0, initial=np.inf)
+        if frame is not None:
+            close = np.flatnonzero(d_hard < BESIDE_RANGE)
+            if len(close):
+                fi_, cj_ = ii[close], jj[close]
+                dx, dy = frame["x"][cj_] - frame["x"][fi_], frame["y"][cj_] - frame["y"][fi_]
+                side = np.abs(-np.sin(frame["psi"][fi_]) * dx + np.cos(frame["psi"][fi_]) * dy)
+                clear = side - 0.5 * (frame["width"][fi_] + frame["width"][cj_]) > BESIDE_CLEARANCE
+                d_hard[close[clear]] = np.inf
         # Yielding: wait before the run while a priority vehicle will reach it within
         # accept_gap or is entering it; one that can no longer stop before the run with
         # max_decel goes on.
@@ -264,14 +277,14 @@ class LeaderChains:
 
 def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
                     pairs: tuple[np.ndarray, np.ndarray] | None = None, chains: LeaderChains | None = None,
-                    freed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    freed: np.ndarray | None = None, ignoring: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
     world ascending), the bumper gap (m, +inf: none) and speed along its heading (m/s) of a car of its world whose
     footprint, grown by :data:`WATCH_MARGIN`, would touch its own within :data:`WATCH_HORIZON` s at constant
     velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
     other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
     catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
-    ``ignored`` are nobody's obstacle here, nor is a car to the cars on its chain of leaders (``chains``: the
+    ``ignored`` are no obstacle here to the cars flagged in ``ignoring`` (default: every car), nor is a car to the cars on its chain of leaders (``chains``: the
     vehicles' :class:`LeaderChains`): the route tables put it behind them, and yielding
     to it would close a cycle (two lines that converge before a shared exit, the follower's footprint projected
     ahead of its leader's). Cars flagged in ``freed`` (the oldest car of a leader cycle, which drives on without its
@@ -285,7 +298,7 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     x, y = snap["x"], snap["y"]
     near = (ii != jj) & (np.maximum(np.abs(x[ii] - x[jj]), np.abs(y[ii] - y[jj])) < WATCH_RANGE)
     if ignored is not None:
-        near &= ~ignored[jj]
+        near &= ~(ignored[jj] & (True if ignoring is None else ignoring[ii]))
     ii, jj = ii[near], jj[near]
     if chains is not None:
         mine = ~chains.contains(ii, jj)  # j queued behind i is i's follower, not its obstacle
@@ -326,6 +339,22 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     return gap, v_seen
 
 
+def cluster_spans(tab: RouteTables, route: np.ndarray, c: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The span of conflict clusters that cars entering cluster ``c`` of their ``route`` enter as one, given the
+    room each needs to stand (``length``, m: its length and jam gap): successive clusters closer than that plus a
+    :data:`CONFLICT_MARGIN` on each side are joined, so a car never stops between them, partly inside one. Returns
+    per car the index of the span's last cluster, and whether cluster ``c`` is joined to the one before it (the car
+    is inside a span it was granted)."""
+    need = length + 2.0 * CONFLICT_MARGIN
+    gaps = tab.cluster_gap[route]  # [n, C]
+    k = np.arange(gaps.shape[1])
+    cut = (gaps >= need[:, None]) & (k[None, :] >= c[:, None])  # the span ends at the first such cluster from c
+    last = np.where(cut.any(axis=1), np.argmax(cut, axis=1), gaps.shape[1] - 1)
+    last = np.minimum(last, np.maximum(np.isfinite(tab.cluster_start[route]).sum(axis=1) - 1, 0))
+    prev = np.where(c > 0, gaps[np.arange(len(c)), np.maximum(c - 1, 0)], np.inf)
+    return np.maximum(last, c), prev < need
+
+
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
                    gap: np.ndarray, v_l: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None = None,
                    chains: LeaderChains | None = None) -> np.ndarray:
@@ -350,6 +379,8 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
       claimants is first to arrive (latched by :meth:`_latch_arrivals`), ties to the smaller
       vehicle id: a strict total order, so the greedy grant in that order is well defined and
       the first claimant of every conflict group whose exit has room always goes;
+    * clusters that a car cannot stand between (:func:`cluster_spans`) are one span for it: it claims the zones
+      of the whole span at once, needs room beyond its last cluster, and once inside holds the rest of it;
     * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place;
     * a holder queued behind the claimant (the claimant is on its chain of leaders:
       ``chains``, the vehicles' :class:`LeaderChains`) cannot clear the zone before the claimant moves, so it does not hold the claimant
@@ -368,10 +399,14 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     c = veh.arrive_c[idx]
     has = c >= 0
     front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
+    last, inside_span = cluster_spans(t, g.r, np.maximum(c, 0), g.L + veh.s0[idx])
     entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
-    exit_ = np.where(has, t.cluster_end[g.r, np.maximum(c, 0)], 0.0)
+    #: entry (m) of the span's last cluster: the zones whose cluster entry lies in entry .. span are the car's
+    span = np.where(has, t.cluster_start[g.r, last], -np.inf)
+    exit_ = np.where(has, t.cluster_end[g.r, last], 0.0)
     to_stop = entry - CONFLICT_MARGIN - front
-    committed = has & (to_stop < g.v**2 / (2.0 * COMMIT_DECEL))
+    # A car inside a span (past the stop point of an earlier cluster of it) was granted the whole span.
+    committed = has & ((to_stop < g.v**2 / (2.0 * COMMIT_DECEL)) | inside_span)
     claimant = has & ~committed & (to_stop < APPROACH_DIST)
     queued = (gap < veh.s0[idx] + QUEUE_GAP) & (v_l < BOX_LEADER_SPEED)
     # Standing at the stop point of its own cluster (last step's wait): not about to reach anything.
@@ -383,24 +418,25 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     rr = t.pair_index(g.r[ii], g.r[jj])
     keep = np.flatnonzero(t.by_pair(t.has_zone, rr) & (ii != jj) & claimant[ii])
     ii, jj, rr = ii[keep], jj[keep], rr[keep]
-    entry_i, entry_j = entry[ii], entry[jj]
+    entry_i, entry_j, span_i, span_j = entry[ii], entry[jj], span[ii], span[jj]
     behind = chains.contains(ii, jj) if chains is not None else None
     fj, rj, vj = front[jj], rear[jj], g.v[jj]
     blocked = np.zeros(len(ii), dtype=bool)  # by a holder or a priority vehicle
     contend = np.zeros(len(ii), dtype=bool)  # both claim conflicting zones of their next clusters
     for z in t.zone:
         ea = t.by_pair(z["ea"], rr)
-        mine = np.isfinite(ea) & (ea == entry_i)
+        mine = np.isfinite(ea) & (ea >= entry_i) & (ea <= span_i)
         if not mine.any():
             continue
         b0, b1, eb, prio = (t.by_pair(z[k], rr) for k in ("b0", "b1", "eb", "prio"))
-        holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & (eb == entry_j)))
+        theirs = (eb >= entry_j) & (eb <= span_j)  # the zone is in j's next span
+        holds = mine & (((fj >= eb - CONFLICT_MARGIN) & (rj <= b1 + CONFLICT_MARGIN)) | (committed[jj] & theirs))
         if behind is not None:
-            holds &= ~behind
+            holds &= ~(behind & (queued[jj] | (vj < CONFLICT_MIN_SPEED)))
         eta_j = (b0 - fj) / np.maximum(vj, CONFLICT_MIN_SPEED)
         priority = mine & (prio < 0) & (fj < b0) & (eta_j < cfg.accept_gap) & ~queued[jj] & ~stalled[jj]
         blocked |= holds | priority
-        contend |= mine & (prio == 0) & claimant[jj] & (eb == entry_j)
+        contend |= mine & (prio == 0) & claimant[jj] & theirs
     free = claimant & box_ok
     np.logical_and.at(free, ii, ~blocked)
     # Greedy grant in precedence order, in parallel rounds: a free claimant is granted once every
@@ -506,7 +542,7 @@ class TrafficSim:
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
             pairs = _same_world_pairs(grp.w, grp.w, self.n_worlds)  # all three rules below look at them
-            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp, pairs)
+            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp, pairs, snap)
             # A closed chain of leaders (each projected just ahead of the next at merges) would stand for ever:
             # its oldest car drives on without its leader (the footprint watch below still stops it short of a car).
             free = leader_cycle_breakers(lead, self.veh.vid[idx])
@@ -523,8 +559,12 @@ class TrafficSim:
             # What the driver sees: a car about to touch its footprint (a situation the route tables miss).
             # A car standing at a wait point is left to the grant that stops it there (yielding to it from inside a
             # cluster could hold both for ever).
+            # Only a car inside a conflict cluster ignores them: one outside (a car drifting sideways into a
+            # narrowing where another waits) has no grant to order the two.
             parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
-            seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, chains, free)
+            in_cluster = (((s + 0.5 * L)[:, None] > t.cluster_start[r]) & ((s - 0.5 * L)[:, None] < t.cluster_end[r])).any(axis=1)
+            seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, chains, free,
+                                               in_cluster)
             seen = seen_gap < gap
             gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
             yielding = yielding | seen
@@ -548,7 +588,7 @@ class TrafficSim:
             ds = 0.5 * (v + v_new) * DT
             # Hard limit (a safety net; rare): never closer than 0.3 m behind a vehicle already on
             # the shared lanelets, never past the stop line; but no car brakes harder than EMERGENCY_DECEL (a
-            # limit that appears at once, too close to stop for, is approached braking at that).
+            # limit that appears at once, a leader that was beside the car and is now ahead, is approached at that).
             hard = np.minimum(np.maximum(hard_gap - 0.3, 0.0), np.where(np.isfinite(stop_gap), np.maximum(stop_gap, 0.0), np.inf))
             v_min = np.maximum(v - EMERGENCY_DECEL * DT, 0.0)
             ds_min = np.where(v_min > 0.0, 0.5 * (v + v_min) * DT, v**2 / (2.0 * EMERGENCY_DECEL))
@@ -688,7 +728,11 @@ class TrafficSim:
         r, s, v = self.veh.route[idx], self.veh.s[idx], self.veh.v[idx]
         fi, fw = t.index(r, s)
         px, py = t.lerp(t.x, fi, fw), t.lerp(t.y, fi, fw)
-        th, kappa = t.lerp(t.heading, fi, fw), t.lerp(t.line_curv, fi, fw)
+        th = t.lerp(t.heading, fi, fw)
+        # the offset's normal: that of the smoothed heading (its cos / sin interpolated: no wrap at +-pi)
+        ns, nc = t.lerp(t.offset_sin, fi, fw), t.lerp(t.offset_cos, fi, fw)
+        norm = np.hypot(ns, nc)
+        ns, nc, kappa = ns / norm, nc / norm, t.lerp(t.offset_curv, fi, fw)
         amp, k, ph = self.veh.lat_amp[idx], self.veh.lat_k[idx], self.veh.lat_ph[idx]
         arg = k * s[:, None] + ph
         # The driver's own line: a share u of the room to one side (the car's side LATERAL_CLEARANCE m inside the
@@ -705,16 +749,16 @@ class TrafficSim:
         f = self.veh.cut_share[idx] * (1.0 - np.abs(u))
         d = (amp * np.sin(arg)).sum(axis=1) + f * t.lerp(t.cut, fi, fw) + u * room
         dd = (amp * k * np.cos(arg)).sum(axis=1) + f * t.lerp(t.cut_slope, fi, fw) + u * room_slope
-        c, sn = np.cos(th), np.sin(th)
-        # Direction of motion of the offset path p + d n: (1 - kappa d) t + d' n.
-        ux = (1.0 - kappa * d) * c - dd * sn
-        uy = (1.0 - kappa * d) * sn + dd * c
+        # Direction of motion of the offset path p + d n (n the smoothed normal, turning at kappa):
+        # t + d' n - kappa d t_smoothed.
+        ux = np.cos(th) - dd * ns - kappa * d * nc
+        uy = np.sin(th) + dd * nc - kappa * d * ns
         return {
             "world": idx // self.cap,
             "vid": self.veh.vid[idx],
             "route": r,
-            "x": px - d * sn,
-            "y": py + d * c,
+            "x": px - d * ns,
+            "y": py + d * nc,
             "vx": v * ux,
             "vy": v * uy,
             "psi": np.arctan2(uy, ux),
