@@ -319,3 +319,29 @@ def test_neighbour_bounds_inside_the_path_do_not_limit_the_room() -> None:
     net = build_network(load_scenario_map(MAPS, sc), sc)
     room = np.concatenate([r.room_left + r.room_right for r in net.routes])
     assert np.median(room) > 3.0, np.median(room)
+
+
+def test_a_leader_beside_the_car_is_no_hard_limit() -> None:
+    """Two cars of ZS2 routes that share a run, the leader 1 m (bumper to bumper) ahead along the route: with
+    their footprints in line the hard no-overlap limit is that 1 m; with the leader 3 m to the side (another line
+    of a wide lanelet, 1.2 m clear) there is none, and the IDM still sees the leader."""
+    from pipeline.sim.traffic import VehicleGroup, leaders
+
+    scenario = "DR_CHN_Merging_ZS2"
+    cfg = SimConfig.from_params(load_params("params.yaml")["simulate"], "params.yaml", "ZS2")
+    tab = route_tables(build_network(load_scenario_map(MAPS, scenario), scenario), cfg)
+    ra, rb = next((a, b) for a, b in zip(*np.nonzero(tab.has_run)) if a != b)
+    k = int(np.flatnonzero(np.isfinite(tab.b0[:, ra, rb]))[0])
+    b0, off = tab.b0[k, ra, rb], tab.off[k, ra, rb]
+    length = np.array([4.5, 4.5])
+    s_b = b0 + 10.0
+    group = VehicleGroup(np.zeros(2, dtype=np.int64), np.array([s_b + off - length.mean() - 1.0, s_b]),
+                         np.array([ra, rb]), length, np.array([8.0, 8.0]))
+
+    def frame(side: float) -> dict[str, np.ndarray]:
+        return {"x": np.array([0.0, 5.5]), "y": np.array([0.0, side]), "psi": np.zeros(2), "width": np.full(2, 1.8)}
+
+    in_line = leaders(tab, cfg, 1, group, group, frame=frame(0.0))
+    beside = leaders(tab, cfg, 1, group, group, frame=frame(3.0))
+    assert in_line[2][0] == pytest.approx(1.0) and in_line[4][0] == 1
+    assert not np.isfinite(beside[2][0]) and beside[4][0] == 1 and beside[0][0] == pytest.approx(in_line[0][0])
