@@ -365,14 +365,12 @@ def _conflict_tables(
         rest = np.flatnonzero(~ok & np.isfinite(d) & again[ib].mask[jb]) if returns[ib] else np.zeros(0, dtype=np.int64)
         if len(rest):
             pairs = cKDTree(xa[rest]).sparse_distance_matrix(again[ib].tree, bound, output_type="ndarray")
-            order = np.lexsort((pairs["j"], pairs["i"]))  # by (i, j on ib): the index map is increasing
-            ii, jj, dist = rest[pairs["i"][order]], again[ib].index[pairs["j"][order]].astype(np.int64), pairs["v"][order]
-            other = np.abs(jj - jb[ii]) * DS > OTHER_PASS
+            ii, jj, dist = rest[pairs["i"]], again[ib].index[pairs["j"]].astype(np.int64), pairs["v"]
+            other = np.abs(jj - jb[ii]) * DS > OTHER_PASS  # filtered before sorting: most pairs are the same pass
             ii, jj, dist = ii[other], jj[other], dist[other]
-            best = np.full(len(xa), np.inf)
-            np.minimum.at(best, ii, dist)
-            first = np.flatnonzero(dist == best[ii])
-            first = first[np.concatenate([[True], ii[first][1:] != ii[first][:-1]])] if len(first) else first
+            # per sample of ia, the nearest other-pass sample (ties: the first on ib)
+            order = np.lexsort((jj, dist, ii))
+            first = order[np.concatenate([[True], ii[order][1:] != ii[order][:-1]])] if len(order) else order
             i2, j2, d2 = ii[first], jj[first], dist[first]
             hit = conflict(i2, j2, d2)
             i2, j2, d2 = i2[hit], j2[hit], d2[hit]
