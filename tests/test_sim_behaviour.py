@@ -345,3 +345,15 @@ def test_a_leader_beside_the_car_is_no_hard_limit() -> None:
     beside = leaders(tab, cfg, 1, group, group, frame=frame(3.0))
     assert in_line[2][0] == pytest.approx(1.0) and in_line[4][0] == 1
     assert not np.isfinite(beside[2][0]) and beside[4][0] == 1 and beside[0][0] == pytest.approx(in_line[0][0])
+
+
+def test_a_parked_car_is_ignored_only_by_the_cars_that_ignore_it() -> None:
+    """A car standing at its wait point (``ignored``) 6 m ahead of a moving one: a watcher inside a conflict cluster
+    (``ignoring``) leaves it to the grant; one outside brakes for it, as for any car (EP1: a car outside every
+    cluster ran into one parked at its wait point, 25 % of frames overlapping)."""
+    snap = _snap([0.0, 6.0], [0.0, 0.0], [0.0, 0.0], [8.0, 0.0])
+    parked = np.array([False, True])
+    outside = footprint_watch(snap, np.array([0, 1]), 1, parked, ignoring=np.array([False, False]))[0]
+    inside = footprint_watch(snap, np.array([0, 1]), 1, parked, ignoring=np.array([True, False]))[0]
+    assert outside[0] == pytest.approx(6.0 - 4.5) and not np.isfinite(inside[0])
+    assert not np.isfinite(footprint_watch(snap, np.array([0, 1]), 1, parked)[0][0])  # default: every car ignores
