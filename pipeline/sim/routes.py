@@ -200,7 +200,7 @@ class BoundSamples:
         return self._samples[key]
 
 
-def moving_average(a: np.ndarray, half: int) -> np.ndarray:
+def _moving_average(a: np.ndarray, half: int) -> np.ndarray:
     """Centred moving average along axis 0 with edge padding (keeps the ends in place)."""
     if half <= 0 or len(a) < 3:
         return a.copy()
@@ -219,7 +219,7 @@ OFFSET_SMOOTHING = 3.0
 def smooth_heading(heading: np.ndarray) -> np.ndarray:
     """``heading`` (rad, one per ``DS`` m) averaged as unit vectors over +-:data:`OFFSET_SMOOTHING` m: a car's
     lateral offset is taken along its normal."""
-    u = moving_average(np.column_stack([np.cos(heading), np.sin(heading)]), int(round(OFFSET_SMOOTHING / DS)))
+    u = _moving_average(np.column_stack([np.cos(heading), np.sin(heading)]), int(round(OFFSET_SMOOTHING / DS)))
     return np.arctan2(u[:, 1], u[:, 0])
 
 
@@ -345,7 +345,7 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     room = np.clip(np.minimum(room_to_bound - VEHICLE_HALF_WIDTH - CUT_CLEARANCE, CUT_MAX), 0.0, None)
     # The room shrinks smoothly (a minimum filter, then averaging) so the clipped offset stays smooth.
     room = _shrink_smoothly(room)
-    return moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
+    return _moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
 
 
 def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1) -> np.ndarray:
@@ -357,7 +357,7 @@ def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1)
     padded = np.pad(room, half, mode="edge")
     low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
     for _ in range(passes):
-        low = moving_average(low, half // passes)
+        low = _moving_average(low, half // passes)
     return low
 
 
@@ -482,9 +482,9 @@ def build_route(
     line = line[:npts]
     tangent = np.gradient(line, axis=0)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
-    heading = moving_average(heading, 2)
+    heading = _moving_average(heading, 2)
     curv = np.gradient(heading) / DS
-    curv = moving_average(curv, int(round(CURVATURE_SMOOTH_HALF_WIDTH / DS)))
+    curv = _moving_average(curv, int(round(CURVATURE_SMOOTH_HALF_WIDTH / DS)))
     ranges = tuple(
         (lid, s_of_par(a), s_of_par(b)) for t in tracks for (lid, a, b) in t.ranges
     )

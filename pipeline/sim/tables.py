@@ -42,7 +42,8 @@ class RouteTables:
         #: car's lateral offset is taken along, and its curvature (1/m): a car metres off the line does not turn the
         #: line's curvature noise into speed noise (braking) and yaw jitter
         smooth = [smooth_heading(r.heading) for r in routes]
-        self.offset_cos, self.offset_sin = np.cos(np.concatenate(smooth)), np.sin(np.concatenate(smooth))
+        offset_heading = np.concatenate(smooth)
+        self.offset_cos, self.offset_sin = np.cos(offset_heading), np.sin(offset_heading)
         self.offset_curv = np.concatenate([_slope(np.unwrap(h)) for h in smooth])
         self.cut = np.concatenate([r.cut for r in routes])
         self.cut_slope = np.concatenate([_slope(r.cut) for r in routes])

@@ -284,8 +284,9 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
     other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
     catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
-    ``ignored`` are no obstacle here to the cars flagged in ``ignoring`` (default: every car), nor is a car to the cars on its chain of leaders (``chains``: the
-    vehicles' :class:`LeaderChains`): the route tables put it behind them, and yielding
+    ``ignored`` are no obstacle here to the cars flagged in ``ignoring`` (default: every car), nor is a car to the
+    cars on its chain of leaders (``chains``: the vehicles' :class:`LeaderChains`): the route tables put it behind
+    them, and yielding
     to it would close a cycle (two lines that converge before a shared exit, the follower's footprint projected
     ahead of its leader's). Cars flagged in ``freed`` (the oldest car of a leader cycle, which drives on without its
     leader: :func:`leader_cycle_breakers`) watch every car, their old leader included. ``pairs``: the vehicles'
@@ -346,13 +347,12 @@ def cluster_spans(tab: RouteTables, route: np.ndarray, c: np.ndarray, length: np
     per car the index of the span's last cluster, and whether cluster ``c`` is joined to the one before it (the car
     is inside a span it was granted)."""
     need = length + 2.0 * CONFLICT_MARGIN
-    gaps = tab.cluster_gap[route]  # [n, C]
+    gaps = tab.cluster_gap[route]  # [n, C], +inf after each route's last cluster
     k = np.arange(gaps.shape[1])
-    cut = (gaps >= need[:, None]) & (k[None, :] >= c[:, None])  # the span ends at the first such cluster from c
-    last = np.where(cut.any(axis=1), np.argmax(cut, axis=1), gaps.shape[1] - 1)
-    last = np.minimum(last, np.maximum(np.isfinite(tab.cluster_start[route]).sum(axis=1) - 1, 0))
+    # the span ends at the first cluster from c with room after it (there is one: the last column is +inf)
+    last = np.argmax((gaps >= need[:, None]) & (k[None, :] >= c[:, None]), axis=1)
     prev = np.where(c > 0, gaps[np.arange(len(c)), np.maximum(c - 1, 0)], np.inf)
-    return np.maximum(last, c), prev < need
+    return last, prev < need
 
 
 def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: int, idx: np.ndarray, g: VehicleGroup,
@@ -383,9 +383,11 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
       of the whole span at once, needs room beyond its last cluster, and once inside holds the rest of it;
     * a claimant that is not granted holds nothing: it neither blocks others nor keeps a place;
     * a holder queued behind the claimant (the claimant is on its chain of leaders:
-      ``chains``, the vehicles' :class:`LeaderChains`) cannot clear the zone before the claimant moves, so it does not hold the claimant
+      ``chains``, the vehicles' :class:`LeaderChains`, and the holder is queued or slower than
+      :data:`CONFLICT_MIN_SPEED`) cannot clear the zone before the claimant moves, so it does not hold the claimant
       back: waiting for it would close a cycle (on a long zone of two converged lines, a queue that leaves one
-      cluster and backs up to the next). The footprint watch still keeps the two apart.
+      cluster and backs up to the next). The footprint watch still keeps the two apart. A holder on that chain
+      that moves on by itself clears the zone, and holds it.
 
     A queued car (exit blocked) waits before the cluster, never inside it, so queues never
     reach into an intersection and cannot close a cycle through it. ``pairs``: the group's
