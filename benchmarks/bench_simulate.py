@@ -8,8 +8,8 @@ other), with the params of this checkout. Prints per scenario and simulator: wal
 not), the share of training frames with two overlapping car footprints (oriented boxes at 90 %),
 the yaw rate's p99 and the p99 of its change per frame, the share of the routing graph's
 entry-exit lanelets that carry traffic, the share of steps braking at 4 and at 5.5 m/s^2 or more, and
-the smallest and the median share of a wide lanelet's room that the cars spread over (:mod:`pipeline.sim.quality`),
-then the total time ratio.
+the smallest and the median share of a wide lanelet's room that the cars spread over (:mod:`pipeline.sim.quality`)
+and how many of the wide lanelets get under half of it, then the total time ratio.
 The CSVs stay under ``--keep`` when given (``<keep>/<label>/{train,val}/...``).
 
     python benchmarks/bench_simulate.py --base /tmp/sim-base --base-own-params
@@ -94,6 +94,8 @@ def _quality(out: Path, maps_dir: Path, scenario: str) -> dict[str, float]:
         "brake55": braking[5.5],
         "spread_min": min(spread) if spread else float("nan"),
         "spread_median": float(np.median(spread)) if spread else float("nan"),
+        "spread_short": sum(share < 0.5 for share in spread),
+        "spread_n": len(spread),
     }
 
 
@@ -129,7 +131,7 @@ def main(
     sims = [("new", ROOT)] + ([("old", base.resolve())] if base else [])
     console = Console()
     columns = ("s", "overlap %", "yaw p99", "dyaw p99", "lanelets %", "standing % q1→q4", "brake≥4 %", "brake≥5.5 %",
-               "spread min", "spread median")
+               "spread min", "spread median", "wide < half")
     table = Table("task", *[f"{label} {col}" for label, _ in sims for col in columns])
     totals = {label: 0.0 for label, _ in sims}
     with tempfile.TemporaryDirectory() as tmp:
@@ -152,7 +154,8 @@ def main(
                 q = _quality(out, maps_dir, t.scenario)
                 cells += [f"{seconds:.1f}", f"{100 * q['overlap']:.2f}", f"{q['yaw_p99']:.1f}", f"{q['yaw_change_p99']:.1f}",
                           f"{100 * q['coverage']:.0f}", f"{100 * q['stopped'][0]:.0f}→{100 * q['stopped'][3]:.0f}",
-                          f"{100 * q['brake4']:.2f}", f"{100 * q['brake55']:.2f}", f"{q['spread_min']:.2f}", f"{q['spread_median']:.2f}"]
+                          f"{100 * q['brake4']:.2f}", f"{100 * q['brake55']:.2f}", f"{q['spread_min']:.2f}", f"{q['spread_median']:.2f}",
+                          f"{q['spread_short']} of {q['spread_n']}"]
             table.add_row(t.short, *cells)
             console.print(f"{t.short} done", highlight=False)
     console.print(table)
