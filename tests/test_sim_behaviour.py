@@ -298,10 +298,8 @@ def test_cluster_spans_join_the_clusters_a_car_cannot_stand_between() -> None:
 
     from pipeline.sim.traffic import cluster_spans
 
-    start = np.array([[0.0, 14.0, 40.0, 56.0, np.inf]])
-    end = np.array([[10.0, 20.0, 50.0, 60.0, np.inf]])
-    gap = np.array([[4.0, 20.0, 6.0, np.inf, np.inf]])
-    tab = SimpleNamespace(cluster_start=start, cluster_end=end, cluster_gap=gap)
+    # clusters at 0-10, 14-20, 40-50 and 56-60 m: the free stretches between them
+    tab = SimpleNamespace(cluster_gap=np.array([[4.0, 20.0, 6.0, np.inf, np.inf]]))
     route = np.zeros(8, dtype=np.int64)
     c = np.array([0, 1, 2, 3, 0, 1, 2, 3])
     need = np.array([5.0] * 4 + [3.0] * 4)

@@ -145,9 +145,7 @@ def test_no_long_stop_inside_a_conflict_zone_unless_queued(scenario: str, monkey
         found["gap"] = np.zeros(0)
         sim.step()
         gap = found["gap"]
-        s, half = sim.veh.s[idx], 0.5 * sim.veh.length[idx]
-        start, end = t.cluster_start[sim.veh.route[idx]], t.cluster_end[sim.veh.route[idx]]
-        inside = (((s + half)[:, None] > start) & ((s - half)[:, None] < end)).any(axis=1)
+        inside = t.in_cluster(sim.veh.route[idx], sim.veh.s[idx], sim.veh.length[idx])
         alone = inside & (sim.veh.v[idx] < 0.3) & (gap > 8.0) & sim.veh.active[idx]
         standing[idx] = np.where(alone, standing[idx] + DT, 0.0)
         worst = max(worst, float(standing.max()))

@@ -99,6 +99,12 @@ class RouteTables:
     def lerp(self, arr: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
         return arr[idx] * (1.0 - w) + arr[idx + 1] * w
 
+    def in_cluster(self, route: np.ndarray, s: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """Per car (``route`` index, arc length ``s`` of its centre along it, ``length``; m): whether its footprint
+        overlaps one of its route's conflict clusters."""
+        front, rear = (s + 0.5 * length)[:, None], (s - 0.5 * length)[:, None]
+        return ((front > self.cluster_start[route]) & (rear < self.cluster_end[route])).any(axis=1)
+
     def pair_index(self, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
         """Flat index of the route pairs ``(ra[k], rb[k])`` into the [R, R] tables, for :meth:`by_pair`."""
         return ra * len(self.npts) + rb

@@ -401,8 +401,9 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     c = veh.arrive_c[idx]
     has = c >= 0
     front, rear = g.s + 0.5 * g.L, g.s - 0.5 * g.L
-    last, inside_span = cluster_spans(t, g.r, np.maximum(c, 0), g.L + veh.s0[idx])
-    entry = np.where(has, t.cluster_start[g.r, np.maximum(c, 0)], np.inf)
+    c0 = np.maximum(c, 0)
+    last, inside_span = cluster_spans(t, g.r, c0, g.L + veh.s0[idx])
+    entry = np.where(has, t.cluster_start[g.r, c0], np.inf)
     #: entry (m) of the span's last cluster: the zones whose cluster entry lies in entry .. span are the car's
     span = np.where(has, t.cluster_start[g.r, last], -np.inf)
     exit_ = np.where(has, t.cluster_end[g.r, last], 0.0)
@@ -414,7 +415,7 @@ def conflict_grant(tab: RouteTables, cfg: SimConfig, veh: Vehicles, n_worlds: in
     # Standing at the stop point of its own cluster (last step's wait): not about to reach anything.
     stalled = np.isfinite(g.zone_stop) & (g.v < CONFLICT_MIN_SPEED)
     room = np.where(has, gap - (exit_ + CONFLICT_MARGIN - front) - g.L - 1.0, np.inf)
-    ring = has & t.cluster_ring[g.r, np.maximum(c, 0)]
+    ring = has & t.cluster_ring[g.r, c0]
     box_ok = ring | (v_l >= BOX_LEADER_SPEED) | (room >= 0.0)
     ii, jj = pairs if pairs is not None else _same_world_pairs(g.w, g.w, n_worlds)
     rr = t.pair_index(g.r[ii], g.r[jj])
@@ -564,9 +565,8 @@ class TrafficSim:
             # Only a car inside a conflict cluster ignores them: one outside (a car drifting sideways into a
             # narrowing where another waits) has no grant to order the two.
             parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
-            in_cluster = (((s + 0.5 * L)[:, None] > t.cluster_start[r]) & ((s - 0.5 * L)[:, None] < t.cluster_end[r])).any(axis=1)
             seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, chains, free,
-                                               in_cluster)
+                                               t.in_cluster(r, s, L))
             seen = seen_gap < gap
             gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
             yielding = yielding | seen
