@@ -66,10 +66,7 @@ class Cluster:
         self.procs: list[subprocess.Popen] = []
         self.scheduler = self._start(["dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                       "--scheduler-file", str(self.file)], base / "scheduler.log")
-        deadline = time.time() + 60
-        while not self.file.exists() and time.time() < deadline:
-            time.sleep(0.2)
-        self.address = json.loads(self.file.read_text())["address"]
+        self.address = self._address(time.time() + 60)
         self.workers = [self._start(["dask", "worker", self.address, "--nthreads", "1", "--no-nanny",
                                      "--host", "127.0.0.1", "--no-dashboard", "--name", f"w{i}"],
                                     base / f"worker{i}.log") for i in range(2)]
@@ -77,6 +74,17 @@ class Cluster:
 
         with Client(self.address, timeout=60) as client:
             client.wait_for_workers(2, timeout=60)
+
+    def _address(self, deadline: float) -> str:
+        """The scheduler's address from its file, once the file is there and whole (the scheduler writes it after
+        creating it: read too early, it is empty)."""
+        while True:
+            try:
+                return json.loads(self.file.read_text())["address"]
+            except (FileNotFoundError, json.JSONDecodeError):
+                if time.time() >= deadline:
+                    raise
+                time.sleep(0.2)
 
     def _start(self, cmd: list[str], log: Path) -> subprocess.Popen:
         proc = subprocess.Popen(cmd, cwd=log.parent, env=sweep_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT)
