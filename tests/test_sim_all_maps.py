@@ -9,13 +9,19 @@ import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.params import load_params
-from pipeline.sim.quality import lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
+from pipeline.sim.quality import flow_by_quarter, lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
 from pipeline.sim.config import SimConfig
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.tasks import INTERACTION_SCENARIOS, PAPER_STREAM
 
 MAPS = "data/maps"
 N_TRAIN = 240
+#: Demand (arrivals/s per entry lanelet) where the simulator's default, 0.06, exceeds what the junction serves.
+#: EP1 is an all-way stop with 11 entry lanelets: at 0.06 (0.66 cars/s) its flow (:func:`flow_by_quarter`) is
+#: no higher than at 0.045 and standing cars grow by 0.10-0.34 over a run at seeds 0-3 (a queue, not a
+#: gridlock: :func:`test_an_overloaded_junction_keeps_flowing`). 0.045 is the stream's demand at MA, its
+#: all-way stop (params.yaml).
+BELOW_CAPACITY = {"DR_USA_Intersection_EP1": 0.045}
 
 
 @pytest.mark.slow
@@ -24,13 +30,14 @@ def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_t
     """No overlapping footprints (at most 0.1 % of frames), no yaw spikes, no gridlock, and most route lanelets
     driven. The paper's scenarios on the default profile's training tracks (params.yaml's demand; conftest.py,
     shared with test_simulate's stricter checks of the same data), the others on 240 training samples at the
-    simulator's default demand."""
+    simulator's default demand, or below it where that exceeds the junction's capacity (:data:`BELOW_CAPACITY`)."""
     section = load_params("params.yaml")["simulate"]
     lmap = load_scenario_map(MAPS, scenario)
     if scenario in PAPER_STREAM.scenarios:
         df = default_train_tracks(scenario)
     else:
         cfg = replace(SimConfig(), warmup_s=section["warmup_s"])
+        cfg = replace(cfg, arrival_rate=BELOW_CAPACITY.get(scenario, cfg.arrival_rate))
         df = simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]  # no val split: not checked here
     assert df.height and df["case_id"].n_unique() >= 10
     assert overlap_share(df) <= 0.001, overlap_share(df)
@@ -38,3 +45,18 @@ def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_t
     quarters = stopped_share_by_quarter(df)
     assert max(quarters) <= 0.75 and quarters[3] <= quarters[0] + 0.25, quarters
     assert lanelet_coverage(df, lmap, scenario)["share"] >= 0.7
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", sorted(BELOW_CAPACITY))
+def test_an_overloaded_junction_keeps_flowing(scenario: str) -> None:
+    """At the simulator's default demand, above the junction's capacity, queues grow but the junction keeps serving
+    them: the traffic's flow never falls below half its first quarter's (a gridlock takes it towards 0), and no
+    footprints overlap."""
+    section = load_params("params.yaml")["simulate"]
+    lmap = load_scenario_map(MAPS, scenario)
+    cfg = replace(SimConfig(), warmup_s=section["warmup_s"])
+    df = simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]
+    flow = flow_by_quarter(df)
+    assert min(flow) >= 0.5 * flow[0], flow
+    assert overlap_share(df) <= 0.001, overlap_share(df)

@@ -12,7 +12,10 @@ from scipy.spatial import cKDTree
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.config import DT, EMERGENCY_DECEL, SimConfig, split_rng
-from pipeline.sim.routes import DS, _polyline, _resample, build_network, lanelet_paths, lateral_room, vehicle_rules
+from pipeline.sim.routes import (
+    DS, ROOM_SLOPE, ROOM_SMOOTHING, _polyline, _resample, _slope_limited_smooth, build_network, lanelet_paths, lateral_room,
+    vehicle_rules,
+)
 from pipeline.sim.simulate import simulate_scenario, simulate_split
 from pipeline.sim.tables import route_tables
 from pipeline.params import load_params
@@ -176,6 +179,32 @@ def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
     left, right = lateral_room(net.routes[0].xy, net.routes[0].heading, paths[net.routes[0].entry, net.routes[0].exit], graph)
     np.testing.assert_array_equal(left, net.routes[0].room_left)
     np.testing.assert_array_equal(right, net.routes[0].room_right)
+
+
+def test_room_smoothing_stays_below_the_raw_room_with_a_bounded_slope_and_bend() -> None:
+    """The smoothed room never exceeds the raw one, is never negative, changes by at most ``ROOM_SLOPE`` m per m
+    and, where above zero, bends by at most what three moving averages of that slope allow; a short wide stretch keeps most of its
+    width (what the old +-18 m minimum filter took away), and a constant room loses only the averaging bound."""
+    rng = np.random.default_rng(0)
+    half = int(round(ROOM_SMOOTHING / DS))
+    for k in range(300):
+        n = int(rng.integers(5, 2000))
+        if k % 3 == 0:  # steps: the nearest bound jumps
+            raw = np.repeat(rng.uniform(0.0, 8.0, n // 20 + 1), 20)[:n]
+        elif k % 3 == 1:  # noise
+            raw = np.abs(rng.normal(3.0, 1.5, n))
+        else:  # a smooth width with narrow spots
+            raw = 3.0 + 2.0 * np.sin(np.arange(n) * DS / rng.uniform(2.0, 40.0)) ** 3
+        room = _slope_limited_smooth(raw)
+        assert (room >= 0.0).all() and (room <= raw + 1e-9).all()
+        assert (np.abs(np.diff(room)) <= ROOM_SLOPE * DS + 1e-9).all()
+        positive = (room[:-2] > 0.0) & (room[1:-1] > 0.0) & (room[2:] > 0.0)  # it bends where clipped at zero
+        assert (np.abs(np.diff(room, 2))[positive] <= 2.0 * ROOM_SLOPE * DS / (2 * half + 1) + 1e-9).all()
+    loss = ROOM_SLOPE * DS * np.sqrt(half * (half + 1))
+    np.testing.assert_allclose(_slope_limited_smooth(np.full(400, 3.0)), 3.0 - loss)
+    wide = np.full(int(60 / DS), 1.0)
+    wide[int(20 / DS):int(40 / DS)] = 4.0  # 20 m at 4 m between narrow stretches
+    assert _slope_limited_smooth(wide)[int(30 / DS)] > 1.0 + ROOM_SLOPE * 10.0 - 2.0 * loss
 
 
 def test_leader_chains_tell_whether_one_car_is_queued_behind_the_other() -> None:

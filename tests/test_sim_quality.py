@@ -13,6 +13,7 @@ from pipeline.sim.quality import (
     CAR_WIDTH,
     boxes_overlap,
     braking_shares,
+    flow_by_quarter,
     lanelet_coverage,
     lanelet_width,
     lateral_spread,
@@ -81,6 +82,15 @@ def test_stopped_share_by_quarter_follows_case_order() -> None:
     # 8 cases, one row each: the first four move, the last four stand.
     df = pl.DataFrame({"case_id": [float(c) for c in range(1, 9)], "vx": [5.0] * 4 + [0.1] * 4, "vy": [0.0] * 8})
     assert stopped_share_by_quarter(df.sample(fraction=1.0, shuffle=True, seed=1)) == [0.0, 0.0, 1.0, 1.0]
+
+
+def test_flow_by_quarter_is_the_summed_speed_per_frame() -> None:
+    # 8 cases of 2 frames: cases 1-4 hold two cars at 5 and 3 m/s (8 m/s per frame), cases 5-8 one car at 0.5 m/s
+    # in one of their frames and none in the other (0.25 m/s per frame): a jam whose traffic no longer covers ground.
+    rows = [(c, t, f, 5.0 if t == 1 else 3.0) for c in range(1, 5) for t in (1, 2) for f in (1, 2)]
+    rows += [(c, 1, 1, 0.5) for c in range(5, 9)] + [(c, 2, 2, 0.0) for c in range(5, 9)]
+    df = pl.DataFrame(rows, schema=["case_id", "track_id", "frame_id", "vx"], orient="row").with_columns(vy=pl.lit(0.0))
+    assert flow_by_quarter(df.sample(fraction=1.0, shuffle=True, seed=1)) == [8.0, 8.0, 0.25, 0.25]
 
 
 def _along(ll: lanelet2.core.ConstLanelet, offsets: np.ndarray) -> list[tuple]:

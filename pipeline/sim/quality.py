@@ -3,7 +3,8 @@
 * :func:`overlap_share`: share of frames (case, frame) in which two cars' oriented footprints
   overlap (separating-axis test on boxes shrunk to ``shrink`` of length and width);
 * :func:`yaw_rate_stats`: percentiles of the yaw rate and of its frame-to-frame change;
-* :func:`stopped_share_by_quarter`: share of standing cars per quarter of the cases (gridlock);
+* :func:`stopped_share_by_quarter`: share of standing cars per quarter of the cases (a growing jam);
+* :func:`flow_by_quarter`: the cars' summed speed per frame, per quarter of the cases (gridlock: it falls to 0);
 * :func:`lanelet_coverage`: which lanelets on an entry-exit route of the routing graph carry traffic;
 * :func:`lateral_spread`: how far the cars spread over the width of the wide lanelets;
 * :func:`braking_shares`: share of steps that brake at 4 or 5.5 m/s^2 or more.
@@ -66,6 +67,22 @@ def stopped_share_by_quarter(df: pl.DataFrame, max_speed: float = 0.3) -> list[f
         .group_by("case_id")
         .agg(pl.col("slow").mean())
         .sort("case_id")["slow"]
+        .to_numpy()
+    )
+    k = len(per_case)
+    return [float(per_case[i * k // 4 : (i + 1) * k // 4].mean()) if (i + 1) * k // 4 > i * k // 4 else 0.0 for i in range(4)]
+
+
+def flow_by_quarter(df: pl.DataFrame) -> list[float]:
+    """Summed speed of all cars per frame (vehicle-m/s: the distance the traffic covers per second) averaged over
+    each quarter of the cases, in case-id order. Where arrivals exceed what a junction serves, queues grow and
+    :func:`stopped_share_by_quarter` rises, but the flow holds at the junction's capacity; in a gridlock it falls
+    towards 0. Cases are weighted equally within a quarter."""
+    per_case = (
+        df.with_columns(speed=(pl.col("vx") ** 2 + pl.col("vy") ** 2).sqrt())
+        .group_by("case_id")
+        .agg(pl.col("speed").sum() / pl.col("frame_id").n_unique())
+        .sort("case_id")["speed"]
         .to_numpy()
     )
     k = len(per_case)

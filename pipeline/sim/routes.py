@@ -348,25 +348,21 @@ def cut_offset(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.C
     return _moving_average(np.clip(offset, -room, room), int(round(4.0 / DS)))
 
 
-def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0, passes: int = 1) -> np.ndarray:
-    """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter over +-``half_width`` m, then ``passes``
-    moving averages over +-``half_width / passes`` m (several passes: close to a Gaussian, so that the slope and
-    the curvature stay continuous too), so that an offset bounded by it changes smoothly and never exceeds the raw
-    room nearby."""
+def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0) -> np.ndarray:
+    """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter over +-``half_width`` m, then a moving average
+    over as much, so that an offset bounded by it changes smoothly and never exceeds the raw room nearby."""
     half = int(round(half_width / DS))
     padded = np.pad(room, half, mode="edge")
     low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
-    for _ in range(passes):
-        low = _moving_average(low, half // passes)
-    return low
+    return _moving_average(low, half)
 
 
 def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet],
                  graph: lanelet2.routing.RoutingGraph, bounds: BoundSamples | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Distance (m) from each sample of ``line`` (every ``DS`` m, headings in rad) to the nearest point on its left
     and on its right of the bounds of the path's lanelets and of the lanelets that merge into or diverge from the
-    path (their traffic drives alongside; their bound points inside the path's own lanelets are no limit), shrunk
-    smoothly (:func:`_shrink_smoothly`). On a lane change the line
+    path (their traffic drives alongside; their bound points inside the path's own lanelets are no limit), made
+    smooth and never above itself (:func:`_slope_limited_smooth`). On a lane change the line
     crosses a bound, so the room there falls to about zero and drivers return to the line. ``bounds``: the
     network's resampled bounds, if shared."""
     if len(line) < 5:
@@ -396,9 +392,31 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
             d, j = cKDTree(pts).query(line)
             on_side = sign * ((pts[j] - line) * normal).sum(axis=1) > 0.0
             dist = np.where(on_side, np.minimum(dist, d), dist)
-        # +-18 m, three passes: a driver's lateral speed and yaw stay continuous where the nearest bound jumps
-        out.append(_shrink_smoothly(dist, 18.0, passes=3))
+        out.append(_slope_limited_smooth(dist))
     return out[0], out[1]
+
+
+#: The fastest a driver's room to one side grows or shrinks along its route (m per m of travel), and the
+#: half-width (m) of each of the three moving averages after: together they bound the lateral speed and
+#: acceleration of a driver who keeps to a share of its room.
+ROOM_SLOPE = 0.08
+ROOM_SMOOTHING = 4.0
+
+
+def _slope_limited_smooth(room: np.ndarray) -> np.ndarray:
+    """``room`` (per ``DS`` sample, m) made smooth and never above itself: the largest function below it whose slope
+    stays within +-:data:`ROOM_SLOPE`, averaged three times over +-:data:`ROOM_SMOOTHING` m and lowered by what the
+    averaging can add to a function of that slope (the slope times the averages' combined standard deviation)."""
+    s = np.arange(len(room)) * DS * ROOM_SLOPE
+    forward = np.minimum.accumulate(room - s) + s
+    backward = (np.minimum.accumulate((room + s)[::-1]) - s[::-1])[::-1]
+    low = np.minimum(forward, backward)
+    half = int(round(ROOM_SMOOTHING / DS))
+    for _ in range(3):
+        low = _moving_average(low, half)
+    # Averaging adds at most the slope times E|X| <= std(X), X the sum of three uniform steps on -half..half
+    # (variance half (half + 1) / 3 each).
+    return np.maximum(low - ROOM_SLOPE * DS * np.sqrt(half * (half + 1)), 0.0)
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:

@@ -79,8 +79,9 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   (6 m/s^2).
 * **Lateral motion**: each driver keeps its own line: a share u ~ U(-1, 1) of the lateral room to the
   right (u < 0) or left of the driving line (:func:`pipeline.sim.routes.lateral_room`: the distance to
-  the bounds of the route's lanelets and of the lanelets merging into or diverging from it, shrunk
-  smoothly; less the car's half width, ``LATERAL_CLEARANCE`` and the sways), blended by 1 - |u| with a
+  the bounds of the route's lanelets and of the lanelets merging into or diverging from it, its slope
+  limited to ``ROOM_SLOPE`` and smoothed, never above the raw distance; less the car's half width,
+  ``LATERAL_CLEARANCE`` and the sways), blended by 1 - |u| with a
   per-vehicle share (uniform 0..1) of the route's curve-cutting offset
   (:func:`pipeline.sim.routes.cut_offset`: a long-wavelength smoothing spline, clipped to the room
   the lanelets' width leaves, up to ``CUT_MAX`` m on wide lanelets such as roundabout rings), plus
