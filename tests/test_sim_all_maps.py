@@ -17,10 +17,10 @@ from pipeline.tasks import INTERACTION_SCENARIOS, PAPER_STREAM
 MAPS = "data/maps"
 N_TRAIN = 240
 #: Demand (arrivals/s per entry lanelet) where the simulator's default, 0.06, exceeds what the junction serves.
-#: EP1 is an all-way stop with 11 entry lanelets: at 0.06 (0.66 cars/s) its flow (:func:`flow_by_quarter`) is
-#: no higher than at 0.045 and standing cars grow by 0.10-0.34 over a run at seeds 0-3 (a queue, not a
-#: gridlock: :func:`test_an_overloaded_junction_keeps_flowing`). 0.045 is the stream's demand at MA, its
-#: all-way stop (params.yaml).
+#: EP1 is an all-way stop with 11 entry lanelets: at 0.06 (0.66 cars/s) a third more arrivals than at 0.045 give
+#: a seventh more flow (:func:`flow_by_quarter`, seeds 0-3) and standing cars grow by 0.10-0.34 over a run (a
+#: queue, not a gridlock: :func:`test_an_overloaded_junction_keeps_flowing`). 0.045 is the stream's demand at MA,
+#: its all-way stop (params.yaml).
 BELOW_CAPACITY = {"DR_USA_Intersection_EP1": 0.045}
 
 
