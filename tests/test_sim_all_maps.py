@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import lanelet2
+import polars as pl
 import pytest
 
 from pipeline.data.maps import load_scenario_map
@@ -24,6 +26,13 @@ N_TRAIN = 240
 BELOW_CAPACITY = {"DR_USA_Intersection_EP1": 0.045}
 
 
+def _train_tracks(lmap: lanelet2.core.LaneletMap, scenario: str, arrival_rate: float) -> pl.DataFrame:
+    """N_TRAIN training samples at ``arrival_rate`` (arrivals/s per entry lanelet), seed 0, the simulator's other
+    defaults and params.yaml's warm-up (no validation split: not checked here)."""
+    cfg = replace(SimConfig(), warmup_s=load_params("params.yaml")["simulate"]["warmup_s"], arrival_rate=arrival_rate)
+    return simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", INTERACTION_SCENARIOS)
 def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_tracks) -> None:
@@ -31,14 +40,11 @@ def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_t
     driven. The paper's scenarios on the default profile's training tracks (params.yaml's demand; conftest.py,
     shared with test_simulate's stricter checks of the same data), the others on 240 training samples at the
     simulator's default demand, or below it where that exceeds the junction's capacity (:data:`BELOW_CAPACITY`)."""
-    section = load_params("params.yaml")["simulate"]
     lmap = load_scenario_map(MAPS, scenario)
     if scenario in PAPER_STREAM.scenarios:
         df = default_train_tracks(scenario)
     else:
-        cfg = replace(SimConfig(), warmup_s=section["warmup_s"])
-        cfg = replace(cfg, arrival_rate=BELOW_CAPACITY.get(scenario, cfg.arrival_rate))
-        df = simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]  # no val split: not checked here
+        df = _train_tracks(lmap, scenario, BELOW_CAPACITY.get(scenario, SimConfig().arrival_rate))
     assert df.height and df["case_id"].n_unique() >= 10
     assert overlap_share(df) <= 0.001, overlap_share(df)
     assert yaw_rate_stats(df)["yaw_change_p99"] < 8.0
@@ -53,10 +59,7 @@ def test_an_overloaded_junction_keeps_flowing(scenario: str) -> None:
     """At the simulator's default demand, above the junction's capacity, queues grow but the junction keeps serving
     them: the traffic's flow never falls below half its first quarter's (a gridlock takes it towards 0), and no
     footprints overlap."""
-    section = load_params("params.yaml")["simulate"]
-    lmap = load_scenario_map(MAPS, scenario)
-    cfg = replace(SimConfig(), warmup_s=section["warmup_s"])
-    df = simulate_scenario(lmap, scenario, N_TRAIN, 0, seed=0, cfg=cfg)["train"]
+    df = _train_tracks(load_scenario_map(MAPS, scenario), scenario, SimConfig().arrival_rate)
     flow = flow_by_quarter(df)
     assert min(flow) >= 0.5 * flow[0], flow
     assert overlap_share(df) <= 0.001, overlap_share(df)

@@ -58,6 +58,13 @@ def overlap_share(df: pl.DataFrame, shrink: float = 0.9) -> float:
     return len(overlapping_frames(df, shrink)) / max(n_frames, 1)
 
 
+def _quarter_means(per_case: np.ndarray) -> list[float]:
+    """Mean of ``per_case`` (one value per case, in case-id order) over each quarter of the cases (0.0 for a quarter
+    without cases)."""
+    k = len(per_case)
+    return [float(per_case[i * k // 4 : (i + 1) * k // 4].mean()) if (i + 1) * k // 4 > i * k // 4 else 0.0 for i in range(4)]
+
+
 def stopped_share_by_quarter(df: pl.DataFrame, max_speed: float = 0.3) -> list[float]:
     """Share (0..1) of car rows slower than ``max_speed`` (m/s) in each quarter of the cases, in
     case-id order (a split's cases follow simulated time): a jam that grows over a run (gridlock)
@@ -69,8 +76,7 @@ def stopped_share_by_quarter(df: pl.DataFrame, max_speed: float = 0.3) -> list[f
         .sort("case_id")["slow"]
         .to_numpy()
     )
-    k = len(per_case)
-    return [float(per_case[i * k // 4 : (i + 1) * k // 4].mean()) if (i + 1) * k // 4 > i * k // 4 else 0.0 for i in range(4)]
+    return _quarter_means(per_case)
 
 
 def flow_by_quarter(df: pl.DataFrame) -> list[float]:
@@ -85,8 +91,7 @@ def flow_by_quarter(df: pl.DataFrame) -> list[float]:
         .sort("case_id")["speed"]
         .to_numpy()
     )
-    k = len(per_case)
-    return [float(per_case[i * k // 4 : (i + 1) * k // 4].mean()) if (i + 1) * k // 4 > i * k // 4 else 0.0 for i in range(4)]
+    return _quarter_means(per_case)
 
 
 def yaw_rates(df: pl.DataFrame, min_speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
