@@ -13,8 +13,8 @@ from scipy.spatial import cKDTree
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.config import DT, EMERGENCY_DECEL, SimConfig, split_rng
 from pipeline.sim.routes import (
-    DS, ROOM_SLOPE, ROOM_SMOOTHING, _polyline, _resample, _slope_limited_smooth, build_network, lanelet_paths, lateral_room,
-    vehicle_rules,
+    DS, ROOM_SLOPE, ROOM_SMOOTHING, _leaves_a_pocket_at_once, _polyline, _resample, _slope_limited_smooth, all_way_stop_lines,
+    build_network, build_route, entries_and_exits, lanelet_paths, lateral_room, vehicle_rules,
 )
 from pipeline.sim.simulate import simulate_scenario, simulate_split
 from pipeline.sim.tables import route_tables
@@ -183,8 +183,9 @@ def test_lateral_room_never_exceeds_the_distance_to_the_bounds() -> None:
 
 def test_room_smoothing_stays_below_the_raw_room_with_a_bounded_slope_and_bend() -> None:
     """The smoothed room never exceeds the raw one, is never negative, changes by at most ``ROOM_SLOPE`` m per m
-    and, where above zero, bends by at most what three moving averages of that slope allow; a short wide stretch keeps most of its
-    width (what the old +-18 m minimum filter took away), and a constant room loses only the averaging bound."""
+    and, where above zero, bends by at most what three moving averages of that slope allow; a constant room and the middle of
+    a long wide stretch keep their whole width (the averaging is paid for only where the room bends down), and a short wide
+    stretch keeps part of it (what the old +-18 m minimum filter took away)."""
     rng = np.random.default_rng(0)
     half = int(round(ROOM_SMOOTHING / DS))
     for k in range(300):
@@ -200,11 +201,14 @@ def test_room_smoothing_stays_below_the_raw_room_with_a_bounded_slope_and_bend()
         assert (np.abs(np.diff(room)) <= ROOM_SLOPE * DS + 1e-9).all()
         positive = (room[:-2] > 0.0) & (room[1:-1] > 0.0) & (room[2:] > 0.0)  # it bends where clipped at zero
         assert (np.abs(np.diff(room, 2))[positive] <= 2.0 * ROOM_SLOPE * DS / (2 * half + 1) + 1e-9).all()
-    loss = ROOM_SLOPE * DS * np.sqrt(half * (half + 1))
-    np.testing.assert_allclose(_slope_limited_smooth(np.full(400, 3.0)), 3.0 - loss)
-    wide = np.full(int(60 / DS), 1.0)
-    wide[int(20 / DS):int(40 / DS)] = 4.0  # 20 m at 4 m between narrow stretches
-    assert _slope_limited_smooth(wide)[int(30 / DS)] > 1.0 + ROOM_SLOPE * 10.0 - 2.0 * loss
+    np.testing.assert_allclose(_slope_limited_smooth(np.full(400, 3.0)), 3.0)
+    long = np.full(int(140 / DS), 1.0)
+    long[int(20 / DS):int(120 / DS)] = 4.0  # 100 m at 4 m between narrow stretches
+    room = _slope_limited_smooth(long)
+    np.testing.assert_allclose(room[int(60 / DS):int(80 / DS)], 4.0)
+    short = np.full(int(60 / DS), 1.0)
+    short[int(20 / DS):int(40 / DS)] = 4.0  # 20 m at 4 m
+    assert _slope_limited_smooth(short)[int(30 / DS)] > 1.0 + 0.5 * ROOM_SLOPE * 10.0
 
 
 def test_leader_chains_tell_whether_one_car_is_queued_behind_the_other() -> None:
@@ -250,6 +254,61 @@ def test_gl_long_run_does_not_lock_where_it_did() -> None:
             share = standing / np.maximum(present, 1.0)
             assert (share < 0.9).all(), f"window ending at {sim.time:.0f} s: standing share per world {share}"
             standing[:], present[:] = 0.0, 0.0
+
+
+def _longest_stand(sim: TrafficSim, seconds: float) -> float:
+    """Run ``sim`` for ``seconds``: the longest time (s) one car stood (< 0.3 m/s) without a break."""
+    streak, owner, worst = np.zeros(len(sim.veh.v)), np.full(len(sim.veh.v), -1), 0.0
+    for _ in range(int(round(seconds / DT))):
+        sim.step()
+        slots = np.flatnonzero(sim.veh.active)
+        fresh = owner[slots] != sim.veh.vid[slots]
+        owner[slots] = sim.veh.vid[slots]
+        streak[slots] = np.where(sim.veh.v[slots] < 0.3, np.where(fresh, 0.0, streak[slots]) + DT, 0.0)
+        worst = max(worst, float(streak[slots].max(initial=0.0)))
+    return worst
+
+
+@pytest.mark.slow
+def test_no_car_waits_for_ever_at_an_all_way_stop() -> None:
+    """MA at params.yaml's demand, four worlds, seed 0, five minutes: no car stands for more than 100 s. Before a car
+    queued behind another approach's stop line stopped being a virtual leader, cars did (144 s; 1,400 s in a
+    half-hour run): one inside the junction waited for its projected leader, queued at another approach behind a car
+    that waited for the junction to clear."""
+    section = load_params("params.yaml")["simulate"]
+    cfg = SimConfig.from_params(section, "params.yaml", "MA")
+    net = build_network(load_scenario_map(MAPS, "DR_USA_Intersection_MA"), "DR_USA_Intersection_MA")
+    sim = TrafficSim(net, cfg, split_rng(0, "DR_USA_Intersection_MA", "train"), 4, route_tables(net, cfg))
+    assert _longest_stand(sim, 300.0) <= 100.0
+
+
+@pytest.mark.slow
+def test_no_route_appears_in_a_pocket_to_leave_it_at_once() -> None:
+    """EP1's entry 30066 is a pocket that opens 17 m along lane 30065: its routes that change to 30065 at once are
+    dropped (a car there comes along 30065), the route that changes from 30065 into the pocket is kept, and no route
+    of the paper's scenarios is dropped. The line of a lane change into a lane that began before the pocket stays
+    within 25 degrees of the lanes' direction (65 when the joined lane was placed from its own start)."""
+    sc = "DR_USA_Intersection_EP1"
+    lmap = load_scenario_map(MAPS, sc)
+    graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
+    pocket, lane = lmap.laneletLayer[30066], lmap.laneletLayer[30065]
+    leaving = list(graph.shortestPath(pocket, lmap.laneletLayer[30037]))
+    assert leaving[1].id == 30065 and _leaves_a_pocket_at_once(leaving, graph)
+    entering = list(graph.shortestPath(lane, lmap.laneletLayer[30020]))
+    assert entering[1].id == 30066 and not _leaves_a_pocket_at_once(entering, graph)
+    net = build_network(lmap, sc)
+    assert not any(r.entry == 30066 and r.lanelets[1] == 30065 for r in net.routes)
+    assert any(r.lanelets[:2] == (30065, 30066) for r in net.routes)
+    route = build_route(leaving, graph, vehicle_rules(), all_way_stop_lines(lmap))
+    direction = np.arctan2(*np.diff(_polyline(lane.centerline)[[0, -1]], axis=0)[0][::-1])
+    early = route.heading[: int(20.0 / DS)]
+    assert np.degrees(np.abs(np.angle(np.exp(1j * (early - direction))))).max() < 25.0
+    for scenario in PAPER_STREAM.scenarios:
+        m = load_scenario_map(MAPS, scenario)
+        g = lanelet2.routing.RoutingGraph(m, vehicle_rules())
+        entries, exits = entries_and_exits(m, g)
+        assert not any(_leaves_a_pocket_at_once(list(p), g) for a in entries for b in exits
+                       if (p := g.shortestPath(a, b)) is not None), scenario
 
 
 def _cycles_naive(lead: np.ndarray) -> list[set[int]]:

@@ -399,24 +399,39 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
 #: The fastest a driver's room to one side grows or shrinks along its route (m per m of travel), and the
 #: half-width (m) of each of the three moving averages after: together they bound the lateral speed and
 #: acceleration of a driver who keeps to a share of its room.
-ROOM_SLOPE = 0.08
+ROOM_SLOPE = 0.16
 ROOM_SMOOTHING = 4.0
 
 
-def _slope_limited_smooth(room: np.ndarray) -> np.ndarray:
-    """``room`` (per ``DS`` sample, m) made smooth and never above itself: the largest function below it whose slope
-    stays within +-:data:`ROOM_SLOPE`, averaged three times over +-:data:`ROOM_SMOOTHING` m and lowered by what the
-    averaging can add to a function of that slope (the slope times the averages' combined standard deviation)."""
+def _slope_limited(room: np.ndarray) -> np.ndarray:
+    """The largest function below ``room`` (per ``DS`` sample, m) whose slope stays within +-:data:`ROOM_SLOPE`."""
     s = np.arange(len(room)) * DS * ROOM_SLOPE
     forward = np.minimum.accumulate(room - s) + s
     backward = (np.minimum.accumulate((room + s)[::-1]) - s[::-1])[::-1]
-    low = np.minimum(forward, backward)
-    half = int(round(ROOM_SMOOTHING / DS))
+    return np.minimum(forward, backward)
+
+
+def _smooth_thrice(a: np.ndarray, half: int) -> np.ndarray:
     for _ in range(3):
-        low = _moving_average(low, half)
-    # Averaging adds at most the slope times E|X| <= std(X), X the sum of three uniform steps on -half..half
-    # (variance half (half + 1) / 3 each).
-    return np.maximum(low - ROOM_SLOPE * DS * np.sqrt(half * (half + 1)), 0.0)
+        a = _moving_average(a, half)
+    return a
+
+
+def _slope_limited_smooth(room: np.ndarray) -> np.ndarray:
+    """``room`` (per ``DS`` sample, m) made smooth and never above itself: a function whose slope stays within
+    +-:data:`ROOM_SLOPE`, averaged three times over +-:data:`ROOM_SMOOTHING` m.
+
+    Averaging lifts a slope-limited function only where it bends down (a narrow spot), by at most what it bends
+    there. So the slope-limited function is lowered, before the averaging, by that lift's largest value within the
+    averages' reach (their average covers the lift at every sample), then slope-limited again: the result is below
+    the raw room, and a room that stays wide keeps its whole width."""
+    low = _slope_limited(room)
+    half = int(round(ROOM_SMOOTHING / DS))
+    lift = np.maximum(_smooth_thrice(low, half) - low, 0.0)
+    reach = 3 * half  # the three averages' combined support (samples each side)
+    padded = np.pad(lift, reach, mode="edge")
+    cover = np.max(np.lib.stride_tricks.sliding_window_view(padded, 2 * reach + 1), axis=1)
+    return np.maximum(_smooth_thrice(_slope_limited(low - cover), half), 0.0)
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -477,9 +492,12 @@ def build_route(
             tracks.append(_Track(g, 0.0))
             continue
         prev = tracks[-1]
-        # The first lanelet of the new track runs alongside the last lanelet of the previous one.
+        # The first lanelet of the new track runs alongside the last lanelet of the previous one: its point beside
+        # that lanelet's start lies at p0 (where it began before, as a lane does beside a pocket that opens from it).
         _, p0, p1 = prev.ranges[-1]
-        tracks.append(_Track(g, p0))
+        joined = _Track(g, 0.0)
+        beside = float(joined.cum[np.argmin(np.hypot(*(joined.xy - prev.at(np.array([p0]))[0]).T))])
+        tracks.append(_Track(g, p0 - beside))
         centres.append(0.5 * (p0 + p1))
     total = tracks[-1].start + tracks[-1].length
     n = max(int(np.ceil(total / (DS / 4))), 1)
@@ -534,6 +552,23 @@ def build_route(
     )
 
 
+#: An entry lanelet that begins this far (m) or more along the lane beside it is a pocket of that lane (a turn lane
+#: that opens beside it): no driver appears in it only to change back at once (:func:`_leaves_a_pocket_at_once`).
+POCKET_START = 5.0
+
+
+def _leaves_a_pocket_at_once(path: list[lanelet2.core.ConstLanelet], graph: lanelet2.routing.RoutingGraph) -> bool:
+    """Whether ``path`` begins with a lane change out of its entry lanelet into a lane that runs beside the entry's
+    start at least :data:`POCKET_START` m after its own start. Such a car would have driven that lane from its start;
+    appearing in the pocket, it cuts across that lane's traffic within metres (the map's entries: lanelets without a
+    predecessor)."""
+    if len(path) < 2 or graph.routingRelation(path[0], path[1]) == RelationType.Successor:
+        return False
+    joined, _ = _resample(_polyline(path[1].centerline), DS)
+    start = _polyline(path[0].centerline)[0]
+    return float(np.argmin(np.hypot(*(joined - start).T))) * DS >= POCKET_START
+
+
 def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
     """All routes of ``lmap``; on the shared ZS map only those of ``scenario``'s direction.
 
@@ -549,7 +584,7 @@ def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
     for a in entries:
         for b in exits:
             path = graph.shortestPath(a, b)
-            if path is not None:
+            if path is not None and not _leaves_a_pocket_at_once(list(path), graph):
                 routes.append(build_route(list(path), graph, rules, stop_lines, bounds))
     sign = DIRECTION_SPLIT.get(scenario)
     if sign is not None:

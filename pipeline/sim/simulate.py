@@ -39,8 +39,9 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
   ``accept_gap`` s (gap acceptance), unless it can no longer stop; a priority vehicle counts a
   yielding one as a virtual leader only while that one moves (>= 1 m/s) or is at the shared
   lanelet, never while it waits. Not virtual leaders either: a vehicle waiting before a conflict
-  cluster that lies before the shared lanelet, and one not yet at a conflict zone that precedes
-  the shared lanelet (the zone's grant orders the two). Two vehicles projected just ahead of each
+  cluster that lies before the shared lanelet, one not yet at a conflict zone that precedes
+  the shared lanelet (the zone's grant orders the two), and one held (< 2 m/s) before an all-way-stop
+  line that precedes the shared lanelet more than ``hard_zone`` + 3 m from it (the stop orders the two). Two vehicles projected just ahead of each
   other (side by side at a merge) are mutual leaders; only the one further behind follows. A hard
   limit (a safety net that rarely acts) keeps every vehicle at least 0.3 m behind a leader on the
   shared lanelets or at the merge point. **Footprint watch** (what a driver sees, for the places the
@@ -106,7 +107,7 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 
 Limits: routes are the shortest path of each entry-exit pair only (no alternative lane-level
 routes, no discretionary or MOBIL lane changes), so turn pockets that no shortest path uses stay
-empty; the conflict rules are conservative (a claimant waits for the whole cluster), so a
+empty, and a path that leaves an entry pocket by a lane change at once is no route (EP1's 30066); the conflict rules are conservative (a claimant waits for the whole cluster), so a
 junction's capacity is below a real one's and the per-task demand in params.yaml is set below it
 (at 0.12 arrivals/s per entry, MA, EP0 and GL run at about 60 % standing cars and FT's ring
 fills up). No pedestrians or cyclists, constant demand, equal demand on every entry lanelet of

@@ -164,6 +164,13 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         # Where a conflict zone precedes the run, the zone's grant orders the two vehicles:
         # one not yet at that zone's cluster is not a virtual leader.
         near &= ~((zfb <= b0 + 1.0) & (sj + hj < zfb - CONFLICT_MARGIN))
+        # So does an all-way stop: a candidate held before a stop line of its route that precedes the run (slower than
+        # CONFLICT_MIN_SPEED: queued, or standing at the line) and more than hard_zone + 3 m from the run is not a
+        # virtual leader; the stop orders the two once it is through. Else a car at or inside the junction that waited
+        # for one queued at another approach, which waits for the junction to clear, would wait for ever.
+        stops = t.stops[c.r[jj]]
+        next_line = np.min(np.where(stops > (sj + hj)[:, None], stops, np.inf), axis=1)
+        near &= ~((next_line <= b0 + 1.0) & (vj < CONFLICT_MIN_SPEED) & (b0 - (sj + hj) > cfg.hard_zone + 3.0))
         ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
         # A virtual leader's gap is relaxed by a share of its distance to the run beyond MERGE_RELAX_FREE m, so
         # the follower drops back over the whole approach (gently) rather than at the run, and is in order
