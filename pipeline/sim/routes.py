@@ -31,6 +31,7 @@ from lanelet2.routing import RelationType
 from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 from scipy.interpolate import BSpline
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from scipy.linalg import solve_banded
 from lanelet2.traffic_rules import Locations, Participants
 
@@ -236,6 +237,10 @@ class _Track:
         edges = np.concatenate([[0.0], np.cumsum(lens)]) * (self.length / max(sum(lens), 1e-9))
         self.ranges = [(ll.id, start + edges[i], start + edges[i + 1]) for i, ll in enumerate(lanelets)]
 
+    def arc_length_beside(self, point: np.ndarray) -> float:
+        """Arc length (m, from the track's own start) of its line's sample nearest to ``point`` ([2], m)."""
+        return float(self.cum[np.argmin(np.hypot(*(self.xy - point).T))])
+
     def at(self, s: np.ndarray) -> np.ndarray:
         """Points at parameters ``s`` (m); linear extrapolation along the end tangents."""
         u = s - self.start
@@ -352,9 +357,7 @@ def _shrink_smoothly(room: np.ndarray, half_width: float = 4.0) -> np.ndarray:
     """``room`` (per ``DS`` sample) shrunk smoothly: a minimum filter over +-``half_width`` m, then a moving average
     over as much, so that an offset bounded by it changes smoothly and never exceeds the raw room nearby."""
     half = int(round(half_width / DS))
-    padded = np.pad(room, half, mode="edge")
-    low = np.min(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
-    return _moving_average(low, half)
+    return _moving_average(minimum_filter1d(room, 2 * half + 1, mode="nearest"), half)
 
 
 def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core.ConstLanelet],
@@ -428,9 +431,7 @@ def _slope_limited_smooth(room: np.ndarray) -> np.ndarray:
     low = _slope_limited(room)
     half = int(round(ROOM_SMOOTHING / DS))
     lift = np.maximum(_smooth_thrice(low, half) - low, 0.0)
-    reach = 3 * half  # the three averages' combined support (samples each side)
-    padded = np.pad(lift, reach, mode="edge")
-    cover = np.max(np.lib.stride_tricks.sliding_window_view(padded, 2 * reach + 1), axis=1)
+    cover = maximum_filter1d(lift, 2 * 3 * half + 1, mode="nearest")  # over the three averages' combined support
     return np.maximum(_smooth_thrice(_slope_limited(low - cover), half), 0.0)
 
 
@@ -495,9 +496,7 @@ def build_route(
         # The first lanelet of the new track runs alongside the last lanelet of the previous one: its point beside
         # that lanelet's start lies at p0 (where it began before, as a lane does beside a pocket that opens from it).
         _, p0, p1 = prev.ranges[-1]
-        joined = _Track(g, 0.0)
-        beside = float(joined.cum[np.argmin(np.hypot(*(joined.xy - prev.at(np.array([p0]))[0]).T))])
-        tracks.append(_Track(g, p0 - beside))
+        tracks.append(_Track(g, p0 - _Track(g, 0.0).arc_length_beside(prev.at(np.array([p0]))[0])))
         centres.append(0.5 * (p0 + p1))
     total = tracks[-1].start + tracks[-1].length
     n = max(int(np.ceil(total / (DS / 4))), 1)
@@ -564,9 +563,7 @@ def _leaves_a_pocket_at_once(path: list[lanelet2.core.ConstLanelet], graph: lane
     predecessor)."""
     if len(path) < 2 or graph.routingRelation(path[0], path[1]) == RelationType.Successor:
         return False
-    joined, _ = _resample(_polyline(path[1].centerline), DS)
-    start = _polyline(path[0].centerline)[0]
-    return float(np.argmin(np.hypot(*(joined - start).T))) * DS >= POCKET_START
+    return _Track([path[1]], 0.0).arc_length_beside(_polyline(path[0].centerline)[0]) >= POCKET_START
 
 
 def build_network(lmap: lanelet2.core.LaneletMap, scenario: str) -> RoadNetwork:
