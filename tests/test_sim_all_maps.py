@@ -11,7 +11,9 @@ import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.params import load_params
-from pipeline.sim.quality import flow_by_quarter, lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats
+from pipeline.sim.quality import (
+    braking_shares, flow_by_quarter, lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats,
+)
 from pipeline.sim.config import SimConfig
 from pipeline.sim.simulate import simulate_scenario
 from pipeline.tasks import INTERACTION_SCENARIOS, PAPER_STREAM
@@ -51,6 +53,17 @@ def test_every_shipped_map_simulates_valid_tracks(scenario: str, default_train_t
     quarters = stopped_share_by_quarter(df)
     assert max(quarters) <= 0.75 and quarters[3] <= quarters[0] + 0.25, quarters
     assert lanelet_coverage(df, lmap, scenario)["share"] >= 0.7
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", PAPER_STREAM.scenarios)
+def test_the_paper_scenarios_brake_hard_rarely(scenario: str, default_train_tracks) -> None:
+    """In the default profile's training tracks (seed 0) at most 0.5 % of the steps brake at 4 m/s^2 or more and
+    at most 0.1 % at 5.5 m/s^2 or more (issue 18's targets; in naturalistic data, decelerations beyond 4 m/s^2
+    are rare events). LN braked at 5.5 m/s^2 or more in 0.13 % before a follower far from a merge stopped braking
+    fully for a virtual leader that drives away."""
+    shares = braking_shares(default_train_tracks(scenario), (4.0, 5.5))
+    assert shares[4.0] <= 0.005 and shares[5.5] <= 0.001, shares
 
 
 @pytest.mark.slow

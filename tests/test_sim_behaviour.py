@@ -358,13 +358,13 @@ def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_ga
         n = len(f.s)
         lead = np.full(n, -1, dtype=np.int64)
         if f is not c or n < 2:  # a newcomer's check: nothing ahead
-            return np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.zeros(n, dtype=bool), lead
+            return np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.zeros(n, dtype=bool), lead, np.zeros(n)
         idx = np.flatnonzero(sim.veh.active)
         a, b = (int(np.flatnonzero(idx == k)[0]) for k in pair)
         lead[a], lead[b] = b, a
         hard = np.full(n, np.inf)
         hard[[a, b]] = 0.0
-        return np.full(n, 8.0), f.v.copy(), hard, np.zeros(n, dtype=bool), lead
+        return np.full(n, 8.0), f.v.copy(), hard, np.zeros(n, dtype=bool), lead, np.zeros(n)
 
     monkeypatch.setattr(traffic, "leaders", cycle_of_two)
     before, v_before = sim.veh.s[pair].copy(), sim.veh.v[pair].copy()
@@ -376,6 +376,100 @@ def test_the_freed_car_of_a_leader_cycle_is_not_held_by_its_projected_leaders_ga
     assert sim.veh.v[pair[held]] == pytest.approx(v_held)
     assert moved[held] == pytest.approx(0.5 * (v_before[held] + v_held) * DT)
     assert moved[oldest] > moved[held] + 0.05 and sim.veh.v[pair[oldest]] > v_held + 0.5, (moved, sim.veh.vid[pair])
+
+
+def _run_pair(scenario: str, short: str, unsheltered: bool = False):
+    """A scenario's network, config and tables, and a route pair (a, b) sharing a run that begins more than 40 m
+    along both routes, ``RouteTables.run_unsheltered`` or not: b0 on b and a0 = b0 + off on a (m)."""
+    cfg = SimConfig.from_params(load_params("params.yaml")["simulate"], "params.yaml", short)
+    net = build_network(load_scenario_map(MAPS, scenario), scenario)
+    tab = route_tables(net, cfg)
+    a0 = tab.b0 + tab.off
+    k, ra, rb = next((k, a, b) for k, a, b in zip(*np.nonzero(np.isfinite(tab.b0)))
+                     if a != b and tab.b0[k, a, b] > 40.0 and a0[k, a, b] > 40.0 and tab.run_unsheltered[k, a, b] == unsheltered)
+    return net, cfg, tab, ra, rb, tab.b0[k, ra, rb], a0[k, ra, rb]
+
+
+@pytest.mark.parametrize("scenario, short, unsheltered", [("DR_CHN_Merging_ZS2", "ZS2", False),
+                                                          ("DR_USA_Roundabout_FT", "FT", True)])
+def test_leaders_report_how_far_the_follower_is_from_a_virtual_leaders_run(scenario, short, unsheltered) -> None:
+    """A candidate 3 m before a shared run, the follower's front 20 m before it: the candidate is a virtual leader
+    and the follower is 20 m from its run (ZS2); at a run that stopping before it does not shelter (here a
+    roundabout entry: the run begins on FT's ring, whose traffic crosses the entry before it) 0, as for a leader
+    on the run (the candidate 5 m into it)."""
+    from pipeline.sim.traffic import VehicleGroup, leaders
+
+    _, cfg, tab, ra, rb, b0, a0 = _run_pair(scenario, short, unsheltered)
+    length = np.array([4.5, 4.5])
+
+    def lead_of_follower(s_b: float) -> tuple[int, float]:
+        group = VehicleGroup(np.zeros(2, dtype=np.int64), np.array([a0 - 20.0 - 2.25, s_b]), np.array([ra, rb]),
+                             length, np.array([8.0, 8.0]))
+        out = leaders(tab, cfg, 1, group, group)
+        return int(out[4][0]), float(out[5][0])
+
+    lead, merge_dist = lead_of_follower(b0 - 3.0)
+    assert lead == 1 and merge_dist == pytest.approx(0.0 if unsheltered else 20.0)
+    assert lead_of_follower(b0 + 5.0) == (1, 0.0)
+
+
+def test_a_run_of_converging_lines_is_unsheltered_and_a_shared_lanelet_is_not() -> None:
+    """EP0: 30056 -> 30047 and 30019 -> 30029 share no lanelet; their lines converge to within 2 m for a few metres
+    (a run of converged lines, where cars side by side touch before the lines meet). 30056 -> 30029 and
+    30021 -> 30029 share their exit lanelet 30029, a run that a follower stopping before it keeps clear of."""
+    scenario = "DR_USA_Intersection_EP0"
+    cfg = SimConfig.from_params(load_params("params.yaml")["simulate"], "params.yaml", "EP0")
+    net = build_network(load_scenario_map(MAPS, scenario), scenario)
+    tab = route_tables(net, cfg)
+    route = {(r.entry, r.exit): i for i, r in enumerate(net.routes)}
+
+    def runs(a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
+        ia, ib = route[a], route[b]
+        return tab.run_unsheltered[np.isfinite(tab.b0[:, ia, ib]), ia, ib]
+
+    assert runs((30056, 30047), (30019, 30029)).tolist() == [True]
+    assert runs((30056, 30029), (30021, 30029)).tolist() == [False]
+
+
+def test_a_car_merging_just_ahead_is_no_reason_for_full_braking_far_from_the_merge(monkeypatch) -> None:
+    """A virtual leader projected 0.5 m into a moving car's front (gap -0.5 m), 1 m/s faster: 40 m before the
+    shared run the follower brakes no harder than it takes to stop hard_zone m before it (v^2 / (2 x 38 m), at
+    least comfortably); 4 m before it (within MERGE_BRAKE_ROOM of the hard zone) it brakes at max_decel, as the
+    plain IDM does this close. (LN, seed 0: 0.10 % of steps braked at 5.5 m/s^2 or more, three in four of them
+    for such a leader with the follower 10 m or more before the run.)"""
+    from pipeline.sim import traffic
+
+    net, cfg, tab, *_ = _run_pair("DR_CHN_Merging_ZS2", "ZS2")
+
+    def decel_of_follower(merge_dist: float) -> tuple[float, float]:
+        sim = TrafficSim(net, cfg, np.random.default_rng(0), 1, tab)
+        while (sim.veh.active & (sim.veh.v > 3.0)).sum() < 2:
+            sim.step()
+        car, other = np.flatnonzero(sim.veh.active & (sim.veh.v > 3.0))[:2]
+
+        def virtual_leader(tab, cfg, n_worlds, f, c, pairs=None, frame=None):
+            n = len(f.s)
+            out = [np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.zeros(n, dtype=bool), np.full(n, -1),
+                   np.zeros(n)]
+            if f is c:
+                idx = np.flatnonzero(sim.veh.active)
+                a, b = (int(np.flatnonzero(idx == k)[0]) for k in (car, other))
+                out[0][a], out[1][a], out[4][a], out[5][a] = -0.5, f.v[a] + 1.0, b, merge_dist
+            return tuple(out)
+
+        v = float(sim.veh.v[car])
+        with monkeypatch.context() as m:
+            m.setattr(traffic, "leaders", virtual_leader)
+            m.setattr(traffic, "conflict_grant", lambda tab, cfg, veh, nw, idx, *a: np.full(len(idx), np.inf))
+            m.setattr(traffic, "footprint_watch", lambda snap, vid, *a, **k: (np.full(len(vid), np.inf),
+                                                                            np.zeros(len(vid))))
+            sim.step()
+        return v, (v - float(sim.veh.v[car])) / DT
+
+    v, far = decel_of_follower(40.0)
+    assert 0.0 < far <= max(B, v**2 / (2.0 * (40.0 - cfg.hard_zone))) + 1e-9, (v, far)
+    _, near = decel_of_follower(4.0)
+    assert near == pytest.approx(cfg.max_decel), near
 
 
 def test_cluster_spans_join_the_clusters_a_car_cannot_stand_between() -> None:
@@ -443,3 +537,16 @@ def test_a_parked_car_is_ignored_only_by_the_cars_that_ignore_it() -> None:
     inside = footprint_watch(snap, np.array([0, 1]), 1, parked, ignoring=np.array([True, False]))[0]
     assert outside[0] == pytest.approx(6.0 - 4.5) and not np.isfinite(inside[0])
     assert not np.isfinite(footprint_watch(snap, np.array([0, 1]), 1, parked)[0][0])  # default: every car ignores
+
+
+def test_a_parked_car_is_left_to_the_grant_only_by_cars_of_routes_with_a_zone_with_its_own() -> None:
+    """The same parked car and a watcher inside a cluster: where their routes have a conflict zone (``granted``)
+    the grant orders them and the watcher ignores it; where they have none (the parked car waits for a third car)
+    the watcher brakes for it (EP0: cars passing one that stood at its cluster 2 m beside their line touched it,
+    0.68 % of seed 1's frames)."""
+    snap = {**_snap([0.0, 6.0], [0.0, 0.0], [0.0, 0.0], [8.0, 0.0]), "route": np.array([0, 1])}
+    parked, inside = np.array([False, True]), np.array([True, False])
+    zone = np.array([[False, True], [True, False]])
+    with_zone = footprint_watch(snap, np.array([0, 1]), 1, parked, ignoring=inside, granted=zone)[0]
+    without = footprint_watch(snap, np.array([0, 1]), 1, parked, ignoring=inside, granted=np.zeros((2, 2), bool))[0]
+    assert not np.isfinite(with_zone[0]) and without[0] == pytest.approx(6.0 - 4.5)

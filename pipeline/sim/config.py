@@ -35,6 +35,7 @@ LATERAL_CLEARANCE = 0.2  #: a driver's own lateral line keeps the car's side thi
 ROOM_SOFTNESS = 0.3  #: where a lateral line's room runs out, it is rounded off over about this much (m)
 MERGE_RELAX = 0.3  #: a virtual leader's gap is lengthened by this share of its distance to the shared run ...
 MERGE_RELAX_FREE = 15.0  #: ... beyond this distance (m): closer, the lines converge and the plain gap counts
+MERGE_BRAKE_ROOM = 5.0  #: a follower more than this (m) before a virtual leader's hard zone brakes no harder than needed
 #: before a shared run that begins on a roundabout ring, two routes' crossings this close (m) are not conflict zones:
 #: entries into the circulating stream are followed (virtual leaders), not negotiated
 RING_ENTRY_ZONE = 30.0

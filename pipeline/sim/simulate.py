@@ -25,7 +25,12 @@ Model (10 Hz, ``DT = 0.1`` s, map frame: x east, y north, metres; speeds m/s):
 * **Longitudinal motion**: the enhanced Intelligent Driver Model (Kesting, Treiber and Helbing, 2010:
   the IDM, blended with the constant-acceleration heuristic where the IDM brakes harder than the
   situation needs, e.g. a leader that appears at a short gap without closing in), braking bounded by
-  ``max_decel`` (6 m/s^2); closer than s0 / 2 to a vehicle leader the plain IDM brakes. The leader is the nearest vehicle ahead whose route shares lanelets with the
+  ``max_decel`` (6 m/s^2); closer than s0 / 2 to a vehicle leader the plain IDM brakes, but no harder
+  than it takes to match a virtual leader's speed before the gap is gone or to stop ``hard_zone`` m
+  before the shared lanelet (at least ``comfortable_decel``), while the follower is still more than
+  ``MERGE_BRAKE_ROOM`` (5 m) before that (not at a roundabout entry, whose ring traffic crosses the entry
+  first, nor where lines of different lanelets converge, whose cars touch side by side first): a car that
+  merges just ahead and drives away is no reason for full braking metres before the merge. The leader is the nearest vehicle ahead whose route shares lanelets with the
   follower's route within ``lookahead`` m, the distance measured along the follower's route.
   Routes that share no lanelet but whose driving lines converge to within 2 m at under 45
   degrees (overlapping intersection lanelets), and the first metres after a diverge while the

@@ -80,6 +80,14 @@ class RouteTables:
         self.off, self.b0, self.b1, self.prio = (
             np.ascontiguousarray(np.moveaxis(pair[name], 2, 0)) for name in ("off", "b0", "b1", "prio")
         )
+        #: [K, R, R] a run that a follower cannot stop short of merely by stopping before it: one that begins on a
+        #: roundabout ring (on route b; the ring's traffic crosses the entry's path before the shared lanelets), or
+        #: driving lines of different lanelets converging (cars side by side touch before the lines meet)
+        on_ring = np.concatenate([np.isin(_lanelet_per_sample(r), np.fromiter(ring, dtype=np.int64)) for r in routes])
+        col = np.broadcast_to(np.arange(len(routes)), self.b0.shape)
+        first = np.clip(np.round(np.where(np.isfinite(self.b0), self.b0, 0.0) / DS).astype(np.int64), 0, self.npts[col] - 1)
+        self.run_unsheltered = np.isfinite(self.b0) & (on_ring[self.offset[col] + first]
+                                                       | np.moveaxis(pair["converged"], 2, 0))
         # Per route pair, over its runs: bounds used to discard pairs that cannot interact.
         valid = np.isfinite(pair["b0"])
         self.has_run = valid.any(axis=2)  # [R, R]: the routes share lanelets
@@ -123,7 +131,8 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
     shared lanelets) and maps a position ``s_b`` to ``s_b + off`` on a. ``prio`` is +1 where a
     reaches the run from a right-of-way lanelet and b from a yielding one (a ignores b's vehicles
     not yet on the run), -1 in the opposite case (a yields to b's vehicles about to enter the run),
-    0 where the map says nothing (vehicles are ordered by their distance to the run).
+    0 where the map says nothing (vehicles are ordered by their distance to the run). ``converged`` marks the runs of
+    two driving lines that share no lanelet but converge (see below).
     """
     ranges = [sorted(r.lanelet_ranges, key=lambda x: (x[1], x[2])) for r in routes]
     by_id = [{lid: (a, b) for lid, a, b in rr} for rr in ranges]
@@ -160,7 +169,7 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
                     a_yields = any((x, y) in yields for x in pa for y in pb)
                     b_yields = any((y, x) in yields for x in pa for y in pb)
                     prio = float(b_yields and not a_yields) - float(a_yields and not b_yields)
-                run.append(prio)
+                run += [prio, False]
             runs[ia, ib] = out
     # Routes that share no lanelet but whose driving lines converge (overlapping lanelets of an
     # intersection, e.g. a turn ending alongside a straight lane): the converged stretch counts
@@ -189,7 +198,7 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
                 if n and (i1 - i0) * DS < CONVERGE_MIN_RUN:
                     continue
                 sa0, sb0, sb1 = i0 * DS, jb[i0] * DS, jb[i1 - 1] * DS
-                runs[ia, ib].append([sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0])
+                runs[ia, ib].append([sa0 - sb0, sb0, max(sb1, sb0 + DS), sa0, 0.0, True])
     k = max([len(v) for v in runs.values()] + [1])
     nr = len(routes)
     tab = {
@@ -197,11 +206,12 @@ def _pair_tables(routes: list[Route], yields: frozenset[tuple[int, int]]) -> dic
         "b0": np.full((nr, nr, k), np.inf),
         "b1": np.full((nr, nr, k), -np.inf),
         "prio": np.zeros((nr, nr, k)),
+        "converged": np.zeros((nr, nr, k), dtype=bool),
     }
     for (ia, ib), lst in runs.items():
-        for j, (o, lo, hi, _, prio) in enumerate(lst):
+        for j, (o, lo, hi, _, prio, converged) in enumerate(lst):
             tab["off"][ia, ib, j], tab["b0"][ia, ib, j], tab["b1"][ia, ib, j] = o, lo, hi
-            tab["prio"][ia, ib, j] = prio
+            tab["prio"][ia, ib, j], tab["converged"][ia, ib, j] = prio, converged
     return tab
 
 

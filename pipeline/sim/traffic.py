@@ -9,7 +9,7 @@ import numpy as np
 from pipeline.sim.routes import RoadNetwork
 from pipeline.sim.config import (
     APPROACH_DIST, BESIDE_CLEARANCE, BESIDE_RANGE, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED,
-    COOLNESS, DT, EMERGENCY_DECEL, LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS,
+    COOLNESS, DT, MERGE_BRAKE_ROOM, EMERGENCY_DECEL, LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS,
     SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
 )
 from pipeline.sim.geometry import boxes_overlap
@@ -130,12 +130,14 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
     Returns, per follower: the bumper gap (m, +inf if none) and speed (m/s) of the effective
     leader (a yield wait counts as a standing leader), the smallest bumper gap to a leader that
     is already on the shared lanelets (m, +inf if none; the hard no-overlap limit), and whether
-    the follower is yielding, and the leader's index in ``c`` (-1: none, or a yield wait). A follower never leads
-    itself (strictly ahead).
+    the follower is yielding, the leader's index in ``c`` (-1: none, or a yield wait), and how far (m) the
+    follower's front is from the shared run that places a virtual leader (0: a leader on the run, or none). A
+    follower never leads itself (strictly ahead).
     """
     t, cfg = tab, cfg
     n = len(f.s)
     gap, v_l, hard, wait = np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf)
+    merge_dist = np.zeros(n)
     lead_of = np.full(n, -1, dtype=np.int64)
     if n and len(c.s):
         ii, jj = pairs if pairs is not None else _same_world_pairs(f.w, c.w, n_worlds)
@@ -176,7 +178,8 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         # the follower drops back over the whole approach (gently) rather than at the run, and is in order
         # before the two lines come close.
         relaxed = ahead + MERGE_RELAX * np.maximum(b0 - sj - MERGE_RELAX_FREE, 0.0)
-        d_all = np.min(np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf), axis=0, initial=np.inf)
+        d_runs = np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf)
+        d_all = np.min(d_runs, axis=0, initial=np.inf)
         # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
         real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
         d_hard = np.min(np.where(ok & real, ahead - hi - hj, np.inf), axis=0, initial=np.inf)
@@ -225,9 +228,15 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         gap[fi] = best[fi] - 0.5 * (f.L[fi] + c.L[cj])
         v_l[fi] = c.v[cj]
         lead_of[fi] = cj
+        # How far the follower's front is from the run that places its leader (0: the leader is on it, or stopping
+        # before the run does not keep the two apart: RouteTables.run_unsheltered).
+        k_best = np.argmin(d_runs[:, sel], axis=0)[None]
+        sheltered = ~np.take_along_axis(on_run[:, sel] | at(t.run_unsheltered, rr[sel]), k_best, axis=0)[0]
+        to_run = np.take_along_axis(a0[:, sel], k_best, axis=0)[0] - si[sel] - hi[sel]
+        merge_dist[fi] = np.where(sheltered, np.maximum(to_run, 0.0), 0.0)
     use_wait = wait < gap
     return (np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait,
-            np.where(use_wait, -1, lead_of))
+            np.where(use_wait, -1, lead_of), np.where(use_wait, 0.0, merge_dist))
 
 
 def leader_cycle_breakers(lead: np.ndarray, vid: np.ndarray) -> np.ndarray:
@@ -284,14 +293,16 @@ class LeaderChains:
 
 def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int, ignored: np.ndarray | None = None,
                     pairs: tuple[np.ndarray, np.ndarray] | None = None, chains: LeaderChains | None = None,
-                    freed: np.ndarray | None = None, ignoring: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    freed: np.ndarray | None = None, ignoring: np.ndarray | None = None,
+                    granted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The last line of defence: per vehicle of ``snap`` (:meth:`TrafficSim.snapshot` of the active vehicles,
     world ascending), the bumper gap (m, +inf: none) and speed along its heading (m/s) of a car of its world whose
     footprint, grown by :data:`WATCH_MARGIN`, would touch its own within :data:`WATCH_HORIZON` s at constant
     velocities, where it is the one behind: the other lies further ahead along its heading than it lies along the
     other's (ties: the younger vehicle, larger id). The route tables order vehicles everywhere they know of; this
     catches the places they miss (two lines that touch without a shared lanelet or a conflict zone). Cars flagged in
-    ``ignored`` are no obstacle here to the cars flagged in ``ignoring`` (default: every car), nor is a car to the
+    ``ignored`` are no obstacle here to the cars flagged in ``ignoring`` (default: every car) whose route has a
+    conflict zone with theirs (``granted``: an [R, R] table over ``snap["route"]``; default: every pair), nor is a car to the
     cars on its chain of leaders (``chains``: the vehicles' :class:`LeaderChains`): the route tables put it behind
     them, and yielding
     to it would close a cycle (two lines that converge before a shared exit, the follower's footprint projected
@@ -306,7 +317,10 @@ def footprint_watch(snap: dict[str, np.ndarray], vid: np.ndarray, n_worlds: int,
     x, y = snap["x"], snap["y"]
     near = (ii != jj) & (np.maximum(np.abs(x[ii] - x[jj]), np.abs(y[ii] - y[jj])) < WATCH_RANGE)
     if ignored is not None:
-        near &= ~(ignored[jj] & (True if ignoring is None else ignoring[ii]))
+        skip = ignored[jj] & (True if ignoring is None else ignoring[ii])
+        if granted is not None:  # the grant orders only cars of routes with a conflict zone between them
+            skip &= granted[snap["route"][ii], snap["route"][jj]]
+        near &= ~skip
     ii, jj = ii[near], jj[near]
     if chains is not None:
         mine = ~chains.contains(ii, jj)  # j queued behind i is i's follower, not its obstacle
@@ -552,7 +566,7 @@ class TrafficSim:
         if len(idx):
             r, s, v, L = grp.r, grp.s, grp.v, grp.L
             pairs = _same_world_pairs(grp.w, grp.w, self.n_worlds)  # all three rules below look at them
-            gap, v_l, hard_gap, waiting, lead = leaders(self.tab, self.cfg, self.n_worlds, grp, grp, pairs, snap)
+            gap, v_l, hard_gap, waiting, lead, merge_dist = leaders(self.tab, self.cfg, self.n_worlds, grp, grp, pairs, snap)
             # A closed chain of leaders (each projected just ahead of the next at merges) would stand for ever:
             # its oldest car drives on without its leader (the footprint watch below still stops it short of a car).
             free = leader_cycle_breakers(lead, self.veh.vid[idx])
@@ -569,11 +583,13 @@ class TrafficSim:
             # What the driver sees: a car about to touch its footprint (a situation the route tables miss).
             # A car standing at a wait point is left to the grant that stops it there (yielding to it from inside a
             # cluster could hold both for ever).
-            # Only a car inside a conflict cluster ignores them: one outside (a car drifting sideways into a
-            # narrowing where another waits) has no grant to order the two.
+            # Only a car inside a conflict cluster ignores them, and only those of routes it has a conflict zone with:
+            # one outside (a car drifting sideways into a narrowing where another waits), or one passing a car that
+            # waits for a third (EP0: beside a car standing at its cluster, lines 2 m apart), has no grant to order
+            # the two.
             parked = (v < WATCH_MIN_SPEED) & (np.isfinite(self.veh.zone_stop[idx]) | self.veh.waiting[idx])
             seen_gap, seen_v = footprint_watch(snap, self.veh.vid[idx], self.n_worlds, parked, pairs, chains, free,
-                                               t.in_cluster(r, s, L))
+                                               t.in_cluster(r, s, L), t.has_zone)
             seen = seen_gap < gap
             gap, v_l, a_l = np.where(seen, seen_gap, gap), np.where(seen, seen_v, v_l), np.where(seen, 0.0, a_l)
             yielding = yielding | seen
@@ -590,6 +606,17 @@ class TrafficSim:
             # brakes) and for a wait point (a yield or a conflict cluster: a standing obstacle).
             calm = ((lead >= 0) & (gap > 0.5 * s0)) | yielding | waiting
             acc_lead = np.where(calm, enhanced_idm(acc_lead, v, a, gap, v_l, a_l, cfg.comfortable_decel), acc_lead)
+            # Closer than that to a virtual leader while still more than MERGE_BRAKE_ROOM m before the hard zone of
+            # the shared run, the driver brakes no harder than it takes to match the leader's speed before the gap
+            # is gone, or to stop hard_zone m before the run, and at least comfortably: a car that merges just ahead
+            # and drives away is no reason for full braking metres before the merge (the hard limit and the
+            # footprint watch still stop the follower short of a car).
+            room = merge_dist - cfg.hard_zone
+            closing = np.maximum(v - (v_l + np.minimum(a_l, 0.0)), 0.0)
+            need_gap = np.where(gap > 0.0, closing**2 / (2.0 * np.maximum(gap, 0.1)), np.inf)
+            need = np.maximum(cfg.comfortable_decel, np.minimum(need_gap, v**2 / (2.0 * np.maximum(room, 0.1))))
+            early = (lead >= 0) & ~calm & (room > MERGE_BRAKE_ROOM)
+            acc_lead = np.where(early, np.maximum(acc_lead, -need), acc_lead)
             acc_stop = idm_acceleration(v, v0, a, T, cfg.comfortable_decel, cfg.max_decel,
                                         [(stop_gap, np.zeros_like(v), STOP_LINE_GAP)])
             acc = np.clip(np.minimum(acc_lead, acc_stop), -cfg.max_decel, a)
@@ -654,7 +681,7 @@ class TrafficSim:
         idx, act = self._active_group()
         # The newcomer as a follower: room for it at the start of its route (it may enter slower).
         new = VehicleGroup(wd, np.full(n, -0.01), route, length, v)
-        gap, v_l, _, waiting, _ = leaders(self.tab, self.cfg, self.n_worlds, new, act)
+        gap, v_l, _, waiting, *_ = leaders(self.tab, self.cfg, self.n_worlds, new, act)
         # Short: closer than the IDM's desired gap (its closing term with the smallest a), so that no newcomer
         # brakes harder than comfortably at once.
         closing = v * np.maximum(v - v_l, 0.0) / (2.0 * np.sqrt(cfg.max_accel[0] * cfg.comfortable_decel))
