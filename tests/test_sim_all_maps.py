@@ -12,7 +12,8 @@ import pytest
 from pipeline.data.maps import load_scenario_map
 from pipeline.params import load_params
 from pipeline.sim.quality import (
-    braking_shares, flow_by_quarter, lanelet_coverage, overlap_share, stopped_share_by_quarter, yaw_rate_stats,
+    braking_shares, flow_by_quarter, lanelet_coverage, lateral_spread, overlap_share, stopped_share_by_quarter,
+    yaw_rate_stats,
 )
 from pipeline.sim.config import SimConfig
 from pipeline.sim.simulate import simulate_scenario
@@ -64,6 +65,18 @@ def test_the_paper_scenarios_brake_hard_rarely(scenario: str, default_train_trac
     fully for a virtual leader that drives away."""
     shares = braking_shares(default_train_tracks(scenario), (4.0, 5.5))
     assert shares[4.0] <= 0.005 and shares[5.5] <= 0.001, shares
+
+
+@pytest.mark.slow
+def test_the_cars_spread_over_the_width_of_FTs_ring(default_train_tracks) -> None:
+    """FT's ring is one lanelet about two lanes wide (12-18 m, in ten parts): on every part the default profile's
+    training tracks (seed 0) spread over at least half of the room a car's centre has (issue 18's target,
+    :func:`lateral_spread`). Before drivers' lines could widen at 0.25 m per m of travel (0.16) the narrowest part
+    got 0.41."""
+    sc = "DR_USA_Roundabout_FT"
+    ring = {lid: d["share"] for lid, d in lateral_spread(default_train_tracks(sc), load_scenario_map(MAPS, sc), sc).items()
+            if d["width"] > 10.0}
+    assert len(ring) == 10 and min(ring.values()) >= 0.5, ring
 
 
 @pytest.mark.slow

@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.data.maps import load_scenario_map
 from pipeline.sim.quality import (
+    _assign_lanelets,
     MIN_COVERAGE_LENGTH,
     CAR_WIDTH,
     boxes_overlap,
@@ -119,6 +120,29 @@ def test_lateral_spread_measures_how_much_of_a_wide_lanelet_the_cars_use() -> No
     assert on_line["spread"] < 0.05
     # fewer frames than min_frames: not measured
     assert ll.id not in lateral_spread(_frame(_along(ll, np.zeros(2))), lmap, sc)
+
+
+def test_lateral_spread_counts_a_car_for_the_lanelet_of_its_path_where_two_overlap() -> None:
+    # OF's ring lanelet 30040 overlaps 30038, which joins it: 21 cars drive a route through 30040 at offsets of
+    # -2..2 m from its driving line. Those on 30038's side are nearer 30038's centreline, but their path (first
+    # frame to last) runs through 30040: the spread is the cars' 5th-95th percentile range, about 3.6 m.
+    sc = "DR_DEU_Roundabout_OF"
+    lmap = load_scenario_map(MAPS, sc)
+    route = next(r for r in build_network(lmap, sc).routes if 30040 in r.lanelets)
+    assert 30038 not in route.lanelets and lanelet2.geometry.overlaps2d(lmap.laneletLayer[30040], lmap.laneletLayer[30038])
+    xy = route.xy[::2]
+    psi = np.unwrap(np.arctan2(*np.gradient(xy, axis=0).T[::-1]))
+    normal = np.column_stack([-np.sin(psi), np.cos(psi)])
+    rows = [(1.0, k + 1, f + 1, *(xy[f] + d * normal[f]), 5 * np.cos(psi[f]), 5 * np.sin(psi[f]), float(psi[f]), 4.5, 1.8)
+            for k, d in enumerate(np.linspace(-2.0, 2.0, 21)) for f in range(len(xy))]
+    df = _frame(rows)
+    spread = lateral_spread(df, lmap, sc, min_frames=50)[30040]["spread"]
+    assert spread == pytest.approx(3.6, abs=0.3)
+    # the nearest centreline alone gives the cars on 30038's side to 30038
+    lanelets = route_lanelets(lmap, sc)
+    best, offset = _assign_lanelets(df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy(), lanelets, np.pi / 4)
+    nearest = offset[best == [ll.id for ll in lanelets].index(30040)]
+    assert np.subtract(*np.percentile(nearest, [95, 5])) < spread - 1.0
 
 
 def test_braking_shares_count_decelerating_steps_within_a_track() -> None:

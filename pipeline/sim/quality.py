@@ -143,18 +143,14 @@ def _mean_heading(ll: lanelet2.core.ConstLanelet) -> float:
     return float(np.arctan2(d[:, 1].sum(), d[:, 0].sum()))
 
 
-def _assign_lanelets(
+def _lanelet_candidates(
     xy: np.ndarray, psi: np.ndarray, lanelets: list[lanelet2.core.ConstLanelet], max_heading_diff: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per position (``xy`` [N, 2] m, heading ``psi`` rad): the index in ``lanelets`` of the lanelet it drives on
-    (-1: none) and its signed lateral offset from that lanelet's centreline (m, + left of the driving direction).
-
-    Among the lanelets whose polygon holds the position with the heading within ``max_heading_diff`` of the
-    local centreline direction, the one whose centreline is nearest (overlapping intersection lanelets go to
-    the one driven)."""
-    best_dist = np.full(len(xy), np.inf)
-    best_ll = np.full(len(xy), -1, dtype=np.int64)
-    offset = np.full(len(xy), np.nan)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every (position, lanelet) pair where the lanelet's polygon holds the position (``xy`` [N, 2] m) and the heading
+    (``psi`` rad) is within ``max_heading_diff`` of the local centreline direction: the position's index, the
+    lanelet's index in ``lanelets``, the distance to its centreline (m) and the signed lateral offset from it (m, +
+    left of the driving direction), sorted by position, then lanelet."""
+    frame, lane, dist, offset = [], [], [], []
     for k, ll in enumerate(lanelets):
         poly = np.array([(p.x, p.y) for p in ll.polygon2d()])
         lo, hi = poly.min(0), poly.max(0)
@@ -167,17 +163,104 @@ def _assign_lanelets(
         seg_len2 = np.maximum((seg**2).sum(1), 1e-12)
         rel = xy[inside, None, :] - c[None, :-1]
         t = np.clip((rel * seg[None]).sum(-1) / seg_len2, 0.0, 1.0)
-        dist = np.hypot(*(rel - t[..., None] * seg[None]).transpose(2, 0, 1))
-        near = np.argmin(dist, axis=1)
+        d = np.hypot(*(rel - t[..., None] * seg[None]).transpose(2, 0, 1))
+        near = np.argmin(d, axis=1)
         seg_dir = np.arctan2(seg[:, 1], seg[:, 0])[near]
         ok = np.abs(np.angle(np.exp(1j * (psi[inside] - seg_dir)))) < max_heading_diff
         rows = np.arange(len(inside))
-        dmin = dist[rows, near]
         side = np.sign(seg[near, 0] * rel[rows, near, 1] - seg[near, 1] * rel[rows, near, 0])
-        better = ok & (dmin < best_dist[inside])
-        best_dist[inside[better]], best_ll[inside[better]] = dmin[better], k
-        offset[inside[better]] = (side * dmin)[better]
-    return best_ll, offset
+        frame.append(inside[ok])
+        lane.append(np.full(int(ok.sum()), k))
+        dist.append(d[rows, near][ok])
+        offset.append((side * d[rows, near])[ok])
+    if not frame:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    frame, lane, dist, offset = (np.concatenate(a) for a in (frame, lane, dist, offset))
+    order = np.lexsort((lane, frame))
+    return frame[order], lane[order].astype(np.int64), dist[order], offset[order]
+
+
+def _first_per_frame(n: int, frame: np.ndarray, order: np.ndarray, lane: np.ndarray,
+                     offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per position 0..n-1, the lane and offset of its first candidate in ``order`` (-1 and nan: none)."""
+    best_ll, best_off = np.full(n, -1, dtype=np.int64), np.full(n, np.nan)
+    f = frame[order]
+    first = order[np.concatenate([[True], f[1:] != f[:-1]])] if len(f) else order
+    best_ll[frame[first]], best_off[frame[first]] = lane[first], offset[first]
+    return best_ll, best_off
+
+
+def _assign_lanelets(
+    xy: np.ndarray, psi: np.ndarray, lanelets: list[lanelet2.core.ConstLanelet], max_heading_diff: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per position (``xy`` [N, 2] m, heading ``psi`` rad): the index in ``lanelets`` of the lanelet it drives on
+    (-1: none) and its signed lateral offset from that lanelet's centreline (m, + left of the driving direction).
+
+    Among the lanelets whose polygon holds the position with the heading within ``max_heading_diff`` of the
+    local centreline direction (:func:`_lanelet_candidates`), the one whose centreline is nearest (overlapping
+    intersection lanelets go to the one driven; ties: the first in ``lanelets``)."""
+    frame, lane, dist, offset = _lanelet_candidates(xy, psi, lanelets, max_heading_diff)
+    return _first_per_frame(len(xy), frame, np.lexsort((lane, dist, frame)), lane, offset)
+
+
+def _assign_on_track_paths(
+    df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, lanelets: list[lanelet2.core.ConstLanelet],
+    max_heading_diff: float = np.pi / 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`_assign_lanelets` for the frames of ``df``, but a frame that lies in several overlapping lanelets
+    goes to one on its track's path, if any. The path: lanelet2's shortest route (lane changes allowed) from a
+    lanelet that holds the track's first frame to one that holds its last, the shortest such route among every
+    pair of them (a car drives one path; a lanelet it merely overlaps at either end leads it there by a detour or
+    not at all). The nearest centreline alone cuts a lanelet's side that faces an overlapping neighbour (a
+    diverging lane, a ring's entry): a car there is nearer the neighbour's centreline, though it drives on its own
+    lanelet."""
+    xy, psi = df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy()
+    frame, lane, dist, offset = _lanelet_candidates(xy, psi, lanelets, max_heading_diff)
+    track = df.select(pl.struct("case_id", "track_id").rank("dense")).to_series().to_numpy() - 1
+    n_tracks = int(track.max()) + 1 if len(track) else 0
+    # each track's first and last frame that some lanelet holds
+    has = np.zeros(len(xy), dtype=bool)
+    has[frame] = True
+    by_time = np.lexsort((df["frame_id"].to_numpy(), track))
+    seen = by_time[has[by_time]]
+    on = track[seen]
+    first_frame, last_frame = np.full(n_tracks, -1, dtype=np.int64), np.full(n_tracks, -1, dtype=np.int64)
+    first, last = np.unique(on, return_index=True)[1], len(on) - 1 - np.unique(on[::-1], return_index=True)[1]
+    first_frame[on[first]], last_frame[on[last]] = seen[first], seen[last]
+    starts, counts = np.unique(frame, return_index=True)[1], np.bincount(frame, minlength=len(xy))
+    slot = np.full(len(xy), -1, dtype=np.int64)
+    slot[frame[starts]] = starts
+
+    def lanes_at(f: int) -> tuple[int, ...]:
+        return tuple(lane[slot[f]: slot[f] + counts[f]]) if f >= 0 else ()
+
+    graph = lanelet2.routing.RoutingGraph(lmap, vehicle_rules())
+    index = {ll.id: k for k, ll in enumerate(lanelets)}
+    length = [lanelet2.geometry.length2d(ll) for ll in lanelets]
+    routes: dict[tuple[int, int], tuple[float, list[int]]] = {}
+
+    def route(a: int, b: int) -> tuple[float, list[int]]:
+        if (a, b) not in routes:
+            path = [lanelets[a]] if a == b else graph.shortestPath(lanelets[a], lanelets[b], 0, True)
+            ids = [index[ll.id] for ll in path if ll.id in index] if path is not None else []
+            routes[a, b] = (sum(length[k] for k in ids) if ids else np.inf, ids)
+        return routes[a, b]
+
+    ends: dict[tuple[tuple[int, ...], tuple[int, ...]], int] = {}
+    path_of_track = np.zeros(n_tracks, dtype=np.int64)
+    paths: list[list[int]] = []
+    for t in range(n_tracks):
+        key = (lanes_at(int(first_frame[t])), lanes_at(int(last_frame[t])))
+        if key not in ends:
+            best = min((route(a, b) for a in key[0] for b in key[1]), key=lambda r: r[0], default=(np.inf, []))
+            ends[key] = len(paths)
+            paths.append(best[1])
+        path_of_track[t] = ends[key]
+    on_path = np.zeros((len(paths), len(lanelets)), dtype=bool)
+    for p, ids in enumerate(paths):
+        on_path[p, ids] = True
+    off_path = ~on_path[path_of_track[track[frame]], lane]
+    return _first_per_frame(len(xy), frame, np.lexsort((lane, dist, off_path, frame)), lane, offset)
 
 
 def lanelet_track_counts(
@@ -225,16 +308,19 @@ def lateral_spread(df: pl.DataFrame, lmap: lanelet2.core.LaneletMap, scenario: s
                    min_frames: int = 200) -> dict[int, dict[str, float]]:
     """How the cars spread over the width of each route lanelet wider than ``min_width`` m (:func:`route_lanelets`,
     :func:`lanelet_width`) that holds at least ``min_frames`` frames: its width, the 5th-95th percentile range
-    ``spread`` of the cars' lateral offsets from its centreline (m) and ``share`` = spread / (width -
+    ``spread`` of the cars' lateral offsets from its centreline (m; a frame in overlapping lanelets counts for the
+    one on its track's path, :func:`_assign_on_track_paths`) and ``share`` = spread / (width -
     :data:`CAR_WIDTH`), the part of the room a car's centre has that the traffic uses (real drivers in a
     two-lane-wide ring: well over half)."""
-    widths = {ll.id: lanelet_width(ll) for ll in route_lanelets(lmap, scenario)}
-    wide = [lmap.laneletLayer[lid] for lid, width in widths.items() if width > min_width]
-    if not wide:
+    lanelets = route_lanelets(lmap, scenario)
+    widths = {ll.id: lanelet_width(ll) for ll in lanelets}
+    if not any(width > min_width for width in widths.values()):
         return {}
-    best_ll, offset = _assign_lanelets(df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy(), wide, np.pi / 4)
+    best_ll, offset = _assign_on_track_paths(df, lmap, lanelets)
     out = {}
-    for k, ll in enumerate(wide):
+    for k, ll in enumerate(lanelets):
+        if widths[ll.id] <= min_width:
+            continue
         mine = offset[best_ll == k]
         if len(mine) < min_frames:
             continue

@@ -402,7 +402,7 @@ def lateral_room(line: np.ndarray, heading: np.ndarray, path: list[lanelet2.core
 #: The fastest a driver's room to one side grows or shrinks along its route (m per m of travel), and the
 #: half-width (m) of each of the three moving averages after: together they bound the lateral speed and
 #: acceleration of a driver who keeps to a share of its room.
-ROOM_SLOPE = 0.16
+ROOM_SLOPE = 0.25
 ROOM_SMOOTHING = 4.0
 
 

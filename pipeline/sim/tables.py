@@ -62,6 +62,7 @@ class RouteTables:
         for i, r in enumerate(routes):
             self.stops[i, : len(r.stop_s)] = r.stop_s
         pair = _pair_tables(routes, yields)
+        pair["on_ring"] = _runs_beginning_on_ring(routes, pair["b0"], ring)
         self.spawn_lo, self.spawn_hi = _spawn_tables(routes)
         zone, self.cluster_start, self.cluster_end, self.cluster_ring = _conflict_tables(
             routes, pair, yields, conflicts, ring, RING_ENTRY_ZONE, reach
@@ -83,11 +84,7 @@ class RouteTables:
         #: [K, R, R] a run that a follower cannot stop short of merely by stopping before it: one that begins on a
         #: roundabout ring (on route b; the ring's traffic crosses the entry's path before the shared lanelets), or
         #: driving lines of different lanelets converging (cars side by side touch before the lines meet)
-        on_ring = np.concatenate([np.isin(_lanelet_per_sample(r), np.fromiter(ring, dtype=np.int64)) for r in routes])
-        col = np.broadcast_to(np.arange(len(routes)), self.b0.shape)
-        first = np.clip(np.round(np.where(np.isfinite(self.b0), self.b0, 0.0) / DS).astype(np.int64), 0, self.npts[col] - 1)
-        self.run_unsheltered = np.isfinite(self.b0) & (on_ring[self.offset[col] + first]
-                                                       | np.moveaxis(pair["converged"], 2, 0))
+        self.run_unsheltered = np.isfinite(self.b0) & np.moveaxis(pair["on_ring"] | pair["converged"], 2, 0)
         # Per route pair, over its runs: bounds used to discard pairs that cannot interact.
         valid = np.isfinite(pair["b0"])
         self.has_run = valid.any(axis=2)  # [R, R]: the routes share lanelets
@@ -289,6 +286,20 @@ class _PassesAgain:
         self.tree = cKDTree(xy[self.index])
 
 
+def _runs_beginning_on_ring(routes: list[Route], b0: np.ndarray, ring: frozenset[int]) -> np.ndarray:
+    """[R, R, K]: whether run k of route pair (a, b) begins on a roundabout ring lanelet (``ring``), judged on route
+    b at the run's start ``b0`` (m; +inf: no run k)."""
+    ring_ids = np.fromiter(ring, dtype=np.int64, count=len(ring))
+    out = np.zeros(b0.shape, dtype=bool)
+    for ib, route in enumerate(routes):
+        on_ring = np.isin(_lanelet_per_sample(route), ring_ids)
+        start = b0[:, ib, :]
+        valid = np.isfinite(start)
+        sample = np.clip(np.round(np.where(valid, start, 0.0) / DS).astype(np.int64), 0, len(on_ring) - 1)
+        out[:, ib, :] = valid & on_ring[sample]
+    return out
+
+
 def _lanelet_per_sample(route: Route) -> np.ndarray:
     """Lanelet id of every driving-line sample of ``route`` (the first range holding its arc length)."""
     s = np.arange(len(route.xy)) * DS
@@ -349,8 +360,7 @@ def _conflict_tables(
                 # The same place of a shared run (not a crossing with a later part of the other route).
                 out |= (sb >= b0 - SHARED_TOL) & (sb <= b1 + SHARED_TOL) & (np.abs(sa - (sb + off)) < SHARED_TOL)
                 a0 = b0 + off
-                first = int(sample_ll[ib][min(int(round(b0 / DS)), len(sample_ll[ib]) - 1)])
-                if first in ring:
+                if pair["on_ring"][ia, ib, k]:
                     out |= (sa >= a0 - entry_zone) & (sa <= a0) & (sb >= b0 - entry_zone) & (sb <= b0)
         return out
 

@@ -9,8 +9,8 @@ import numpy as np
 from pipeline.sim.routes import RoadNetwork
 from pipeline.sim.config import (
     APPROACH_DIST, BESIDE_CLEARANCE, BESIDE_RANGE, BOX_LEADER_SPEED, COMMIT_DECEL, CONFLICT_MARGIN, CONFLICT_MIN_SPEED,
-    COOLNESS, DT, MERGE_BRAKE_ROOM, EMERGENCY_DECEL, LATERAL_CLEARANCE, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP, ROOM_SOFTNESS,
-    SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
+    COOLNESS, DT, EMERGENCY_DECEL, LATERAL_CLEARANCE, MERGE_BRAKE_ROOM, MERGE_RELAX, MERGE_RELAX_FREE, QUEUE_GAP,
+    ROOM_SOFTNESS, SPAWN_RETRY_S, STOP_LINE_GAP, WATCH_HORIZON, WATCH_MARGIN, WATCH_MIN_SPEED, WATCH_RANGE, SimConfig,
 )
 from pipeline.sim.geometry import boxes_overlap
 from pipeline.sim.tables import RouteTables, route_tables
@@ -149,6 +149,8 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         lead &= (sj - hj <= at(t.b1_max, rr)) & (sj >= b0_min - cfg.merge_zone)
         yld = at(t.yields_any, rr) & (sj - hj < at(t.b0_max, rr) + 1.0) & (b0_min - sj < cfg.lookahead)
         keep = np.flatnonzero(lead | yld)
+        if not len(keep):  # what the full path below gives when no pair can interact
+            return gap, v_l, hard, np.zeros(n, dtype=bool), lead_of, merge_dist
         ii, jj, rr, sj, si, hj = ii[keep], jj[keep], rr[keep], sj[keep], si[keep], hj[keep]
         vj, vi, hi, wj = c.v[jj], f.v[ii], 0.5 * f.L[ii], c.wait[jj]
         zfb = at(t.zone_first_b, rr)
@@ -170,8 +172,8 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         # CONFLICT_MIN_SPEED: queued, or standing at the line) and more than hard_zone + 3 m from the run is not a
         # virtual leader; the stop orders the two once it is through. Else a car at or inside the junction that waited
         # for one queued at another approach, which waits for the junction to clear, would wait for ever.
-        stops = t.stops[c.r[jj]]
-        next_line = np.min(np.where(stops > (sj + hj)[:, None], stops, np.inf), axis=1)
+        stops, c_front = t.stops[c.r], (c.s + 0.5 * c.L)[:, None]
+        next_line = np.minimum.reduce(np.where(stops > c_front, stops, np.inf), axis=1)[jj]  # per candidate, then per pair
         near &= ~((next_line <= b0 + 1.0) & (vj < CONFLICT_MIN_SPEED) & (b0 - (sj + hj) > cfg.hard_zone + 3.0))
         ok = (sj - hj <= b1) & (ahead > 1e-6) & (ahead < cfg.lookahead)
         # A virtual leader's gap is relaxed by a share of its distance to the run beyond MERGE_RELAX_FREE m, so
@@ -179,10 +181,10 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         # before the two lines come close.
         relaxed = ahead + MERGE_RELAX * np.maximum(b0 - sj - MERGE_RELAX_FREE, 0.0)
         d_runs = np.where(ok & (on_run | near), np.where(on_run, ahead, relaxed), np.inf)
-        d_all = np.min(d_runs, axis=0, initial=np.inf)
+        d_all = np.minimum.reduce(d_runs, axis=0, initial=np.inf)
         # The hard limit: leaders on the run, and virtual ones once the follower is at the run.
         real = on_run | (near & (si + hi >= a0 - cfg.hard_zone))
-        d_hard = np.min(np.where(ok & real, ahead - hi - hj, np.inf), axis=0, initial=np.inf)
+        d_hard = np.minimum.reduce(np.where(ok & real, ahead - hi - hj, np.inf), axis=0, initial=np.inf)
         if frame is not None:
             close = np.flatnonzero(d_hard < BESIDE_RANGE)
             if len(close):
@@ -198,7 +200,7 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         wait_gap = a0 - si - hi - 1.0
         conflict = (prio < 0) & (si + hi < a0 + 0.5) & (sj - hj < b0 + 1.0) & (eta < cfg.accept_gap)
         conflict &= (b0 - sj < cfg.lookahead) & (wait_gap >= vi**2 / (2.0 * cfg.max_decel))
-        d_wait = np.min(np.where(conflict, wait_gap, np.inf), axis=0, initial=np.inf)
+        d_wait = np.minimum.reduce(np.where(conflict, wait_gap, np.inf), axis=0, initial=np.inf)
         if f is c:
             # Mutual leaders (two vehicles side by side, each projected just ahead of the other
             # through different runs): only the one behind in the map follows, judged by the
@@ -230,9 +232,10 @@ def leaders(tab: RouteTables, cfg: SimConfig, n_worlds: int, f: VehicleGroup, c:
         lead_of[fi] = cj
         # How far the follower's front is from the run that places its leader (0: the leader is on it, or stopping
         # before the run does not keep the two apart: RouteTables.run_unsheltered).
-        k_best = np.argmin(d_runs[:, sel], axis=0)[None]
-        sheltered = ~np.take_along_axis(on_run[:, sel] | at(t.run_unsheltered, rr[sel]), k_best, axis=0)[0]
-        to_run = np.take_along_axis(a0[:, sel], k_best, axis=0)[0] - si[sel] - hi[sel]
+        k_best = np.argmin(d_runs[:, sel], axis=0)
+        flat = t.run_unsheltered.reshape(len(t.run_unsheltered), -1)
+        sheltered = ~(on_run[k_best, sel] | flat[k_best, rr[sel]])
+        to_run = a0[k_best, sel] - si[sel] - hi[sel]
         merge_dist[fi] = np.where(sheltered, np.maximum(to_run, 0.0), 0.0)
     use_wait = wait < gap
     return (np.where(use_wait, np.maximum(wait, 0.0), gap), np.where(use_wait, 0.0, v_l), hard, use_wait,
