@@ -69,7 +69,7 @@ def test_the_paper_scenarios_brake_hard_rarely(scenario: str, default_train_trac
 
 @pytest.mark.slow
 def test_the_cars_spread_over_the_width_of_FTs_ring(default_train_tracks) -> None:
-    """FT's ring is one lanelet about two lanes wide (12-18 m, in ten parts): on every part the default profile's
+    """FT's ring is one lanelet about two lanes wide (10-18 m, in ten parts): on every part the default profile's
     training tracks (seed 0) spread over at least half of the room a car's centre has (issue 18's target,
     :func:`lateral_spread`). Before drivers' lines could widen at 0.25 m per m of travel (0.16) the narrowest part
     got 0.41."""
