@@ -3,7 +3,8 @@
 Runs the simulator of this checkout and, with ``--base``, that of another checkout (e.g. a
 ``git worktree add /tmp/sim-base <rev>`` of the revision before a change) for every scenario of a
 ``simulate.profiles`` profile, each scenario in a fresh subprocess (so neither import can see the
-other), with the params of this checkout. Prints per scenario and simulator: wall seconds of
+other) in the stages' environment (:func:`pipeline.runenv.stage_env`: one thread, the numeric code paths that
+wrote the committed data), with the params of this checkout. Prints per scenario and simulator: wall seconds of
 ``simulate_scenario`` (train and val; route building included, interpreter start-up and imports
 not), the share of training frames with two overlapping car footprints (oriented boxes at 90 %),
 the yaw rate's p99 and the p99 of its change per frame, the share of the routing graph's
@@ -33,6 +34,7 @@ from rich.table import Table
 
 from pipeline.errors import InputError, clean_errors
 from pipeline.params import get, load_params
+from pipeline.runenv import stage_env
 from pipeline.sim.config import PER_TASK, STAGE_KEYS, SimConfig
 from pipeline.tasks import PAPER_STREAM
 
@@ -63,7 +65,8 @@ print(json.dumps({"seconds": seconds}))
 
 
 def _run(checkout: Path, maps_dir: Path, scenario: str, counts: tuple[int, int], seed: int, section: dict, out: Path) -> float:
-    env = dict(os.environ, PYTHONPATH=str(checkout))
+    # the stage's environment (pipeline.runenv): the same numeric code paths as the committed data, on either side
+    env = dict(stage_env(os.environ), PYTHONPATH=str(checkout))
     args = [sys.executable, "-c", _SIMULATE, str(maps_dir), scenario, str(counts[0]), str(counts[1]), str(seed),
             json.dumps(section), str(out)]
     res = subprocess.run(args, env=env, cwd=checkout, capture_output=True, text=True, check=False)
