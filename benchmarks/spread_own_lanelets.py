@@ -16,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import lanelet2
 import numpy as np
 import polars as pl
 import typer
@@ -44,12 +45,13 @@ def _share(offsets: np.ndarray, width: float, min_frames: int) -> float:
     return float((p95 - p5) / (width - CAR_WIDTH))
 
 
-def _frames(scenario: str, cfg: SimConfig, seed: int, worlds: int, minutes: float) -> tuple[pl.DataFrame, np.ndarray]:
+def _frames(lmap: lanelet2.core.LaneletMap, scenario: str, cfg: SimConfig, seed: int, worlds: int,
+            minutes: float) -> tuple[pl.DataFrame, np.ndarray]:
     """INTERACTION-columned frames of every car (case = world, track = vehicle id) and each frame's lanelet id."""
-    lmap = load_scenario_map(ROOT / "data/maps", scenario)
     net = build_network(lmap, scenario)
-    sim = TrafficSim(net, cfg, split_rng(seed, scenario, "train"), worlds, route_tables(net, cfg))
-    per_sample = [_lanelet_per_sample(r) for r in net.routes]
+    tab = route_tables(net, cfg)
+    sim = TrafficSim(net, cfg, split_rng(seed, scenario, "train"), worlds, tab)
+    per_sample = np.concatenate([_lanelet_per_sample(r) for r in net.routes])  # flat, as the route tables' samples
     for _ in range(int(round(cfg.warmup_s / DT))):
         sim.step()
     rows, lanelet = [], []
@@ -58,9 +60,8 @@ def _frames(scenario: str, cfg: SimConfig, seed: int, worlds: int, minutes: floa
         if k % 2:
             continue
         f = sim.snapshot()
-        s = sim.veh.s[np.flatnonzero(sim.veh.active)]
-        lanelet.append(np.array([per_sample[r][min(max(int(round(si / DS)), 0), len(per_sample[r]) - 1)]
-                                 for r, si in zip(f["route"], s)], dtype=np.int64))
+        s, r = sim.veh.s[np.flatnonzero(sim.veh.active)], f["route"]
+        lanelet.append(per_sample[tab.offset[r] + np.clip(np.round(s / DS).astype(np.int64), 0, tab.npts[r] - 1)])
         rows.append(pl.DataFrame({"case_id": f["world"].astype(np.float64), "track_id": f["vid"].astype(np.int64),
                                   "frame_id": np.full(len(s), k, dtype=np.int64), "x": f["x"], "y": f["y"],
                                   "psi_rad": f["psi"]}))
@@ -87,8 +88,8 @@ def main(
     under = {"own": 0, "measure": 0, "nearest": 0, "n": 0}
     for t in [t for t in PAPER_STREAM.tasks if not only or t.short in only]:
         cfg = SimConfig.from_params(get(p, "simulate"), str(params), t.short)
-        df, own = _frames(t.scenario, cfg, seed, worlds, minutes)
         lmap = load_scenario_map(ROOT / "data/maps", t.scenario)
+        df, own = _frames(lmap, t.scenario, cfg, seed, worlds, minutes)
         wide = [ll for ll in route_lanelets(lmap, t.scenario) if lanelet_width(ll) > WIDE_LANELET]
         measured = lateral_spread(df, lmap, t.scenario, min_frames=min_frames)
         xy, psi = df.select("x", "y").to_numpy(), df["psi_rad"].to_numpy()
